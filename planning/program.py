@@ -1203,9 +1203,13 @@ def _ik_in_time(robot, arm, poses, t, ref, ik, cfg, knot_s, name, seeded) -> np.
         if perr.max() <= tol_p and aerr.max() <= tol_a:
             return qa
         step = max(1, step // 2)
-    k = int(np.argmax(perr))
-    raise PlanningError(f"{name} ({arm} arm) at t = {t[k]:.3f} s: the path cannot be followed within "
-                        f"{cfg.max_tracking_error_mm} mm ({perr[k] * 1e3:.2f} mm off)")
+    if perr.max() > tol_p:
+        k = int(np.argmax(perr))
+        raise PlanningError(f"{name} ({arm} arm) at t = {t[k]:.3f} s: the path cannot be followed within "
+                            f"{cfg.max_tracking_error_mm} mm ({perr[k] * 1e3:.2f} mm off)")
+    k = int(np.argmax(aerr))
+    raise PlanningError(f"{name} ({arm} arm) at t = {t[k]:.3f} s: the tool axis cannot be kept within "
+                        f"{cfg.max_normal_error_deg} deg of the path ({math.degrees(aerr[k]):.2f} deg off)")
 
 
 def plan_retreat(q_from: np.ndarray, robot: RobotModel, cfg: MotionConfig, *, name: str = "retreat") -> Trajectory:

@@ -124,10 +124,10 @@ class PosePath:
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
     def poses_at(self, s_query) -> np.ndarray:
-        s_query = np.atleast_1d(s_query)
-        out = np.zeros((len(s_query), 4, 4))
-        out[:, :3, :3] = self.rotations_at(s_query)
-        out[:, :3, 3] = self.positions_at(s_query)
+        i, u = self._locate(np.atleast_1d(s_query))
+        out = np.zeros((len(i), 4, 4))
+        out[:, :3, :3] = np.einsum("nij,njk->nik", self.rotations[i], _exp_batch(self._omega[i] * u[:, None]))
+        out[:, :3, 3] = self.positions[i] + u[:, None] * (self.positions[i + 1] - self.positions[i])
         out[:, 3, 3] = 1.0
         return out
 

@@ -464,6 +464,15 @@ def test_tcp_path_is_followed_within_a_tenth_of_a_millimetre(robot, mcfg):
     np.testing.assert_allclose(right, np.broadcast_to(robot.home_q[ARM_COLUMNS["right"]], right.shape), atol=1e-9)
 
 
+def test_a_tool_axis_that_cannot_be_kept_is_refused_naming_the_angle(robot, mcfg):
+    """With an angle tolerance below what IK itself reaches, the refusal names the angle, not the distance."""
+    t, q = taught(robot)
+    left, _ = robot.fk_batch(q)
+    strict = dataclasses.replace(mcfg, max_normal_error_deg=1e-9)
+    with pytest.raises(PlanningError, match=r"left arm\) at t = \d+\.\d{3} s: the tool axis cannot be kept within 1e-09 deg"):
+        plan_tcp_path({"left": left}, t, robot, strict, q_reference=q)
+
+
 def test_a_tighter_tracking_tolerance_adds_knots_where_the_spline_strays(robot, mcfg):
     """The knots added in the intervals where the joint spline leaves the path (solved all at
     once) make it follow within the tolerance; the program keeps every guarantee."""
