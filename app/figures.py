@@ -133,7 +133,8 @@ def plan_figure_png(scan: Any, result: Any, *, dpi: int = 110) -> bytes:
     dropped = len(plan.extra.get("dropped_strokes", []))
     fig.suptitle(
         f"{Path(plan.frame).name or 'frame'}: confidence {plan.confidence:.2f}; {len(plan.strokes)} strokes "
-        f"({clipped} clipped, {dropped} dropped); {plan.timing_ms.get('total', float('nan')):.1f} ms; "
+        f"({clipped} clipped, {dropped} dropped); {plan.timing_ms.get('total', float('nan')):.1f} ms "
+        f"(CPU {plan.timing_ms.get('cpu', float('nan')):.1f}); "
         f"spine line vs symmetry {dg.get('axis_disagreement_deg', float('nan')):.2f} deg, "
         f"{dg.get('offset_disagreement_mm', float('nan')):.1f} mm",
         fontsize=11,

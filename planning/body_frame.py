@@ -43,7 +43,7 @@ import numpy as np
 from planning import PlanningError
 from planning.plan import BodyFrame
 from planning.ransac import FitError, fit_line, fit_plane
-from planning.surface import CROP_PAD_PX, SurfaceConfig, box_smooth
+from planning.surface import CROP_PAD_PX, SurfaceConfig, _median, box_smooth
 
 
 class NoLabelsError(PlanningError):
@@ -395,12 +395,6 @@ def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray
     gu = (d01 - d00) * (1 - fv) + (d11 - d10) * fv
     gv = bot - top
     return val, gu, gv, ok
-
-
-def _median(x: np.ndarray) -> float:
-    """Median by one partition (np.median's overhead is ~80 us per call)."""
-    k = len(x) // 2
-    return float(np.partition(x, k)[k])
 
 
 class _MirrorResiduals:

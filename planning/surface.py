@@ -419,7 +419,7 @@ def box_smooth(depth: np.ndarray, radius: int, min_fraction: float = 0.6) -> np.
 
 
 def _median(x: np.ndarray) -> float:
-    """Median by one partition (np.median costs several times more)."""
+    """Median (the upper one of an even count) by one partition (np.median's overhead is ~80 us a call)."""
     k = len(x) // 2
     return float(np.partition(x, k)[k])
 

@@ -43,7 +43,7 @@ def test_plane_known_answer_with_outliers(seed):
     assert fit.rms_m < 0.003
 
 
-def test_plane_is_deterministic_for_a_seed_and_varies_with_it():
+def test_plane_is_deterministic_for_a_seed():
     pts, _, _ = _plane_scene(3, outlier_fraction=0.6)
     a = fit_plane(pts, threshold_m=0.006, seed=11)
     b = fit_plane(pts, threshold_m=0.006, seed=11)

@@ -19,7 +19,7 @@ views and noise), and prints one row per scan:
 A scan the pipeline refuses is reported with its reason and counts as a miss.
 
 ``--stress N`` instead renders N synthetic scans per hard condition (STRESS below: strong
-tilt, pitch, spin and roll, kyphosis, near and far cameras, more noise and holes, wavy label
+tilt, pitch, spin and roll, bodies from the ends of every shape range, kyphosis, near and far cameras, more noise and holes, wavy label
 borders, speckle, other image sizes and intrinsics, a yawed and offset body, occluded patches,
 and all of it together) and prints per condition how many met every target, how many were
 refused (with their reasons) and how many were planned but missed a target (SILENT: a wrong
@@ -66,6 +66,7 @@ STRESS: dict[str, dict[str, object]] = {
     "pitch 15-35 deg": {"pitch_deg": _sym(15, 35)},
     "spin any": {"spin_deg": (-180, 180)},
     "roll 8-20 deg": {"roll_deg": _sym(8, 20)},
+    "extreme bodies": {"gender": (0.0, 1.0), "muscle": (0.0, 1.0), "weight": (0.0, 1.0), "height_scale": (0.8, 1.2)},
     "kyphosis 0.8-1": {"kyphosis": (0.8, 1.0)},
     "near 0.6-0.8 m": {"height_m": (0.6, 0.8)},
     "far 1.4-2.5 m": {"height_m": (1.4, 2.5)},
@@ -77,7 +78,7 @@ STRESS: dict[str, dict[str, object]] = {
                 "cy_px": (100, 140)},
     "1280x720": {"width_px": 1280, "height_px": 720, "fx_px": (800, 1100), "fy_px": "fx", "cx_px": (600, 680),
                  "cy_px": (320, 400)},
-    "yaw 10-45 deg, offset": {"yaw_deg": _sym(10, 45), "offset_x_m": (-0.15, 0.15), "offset_y_m": (-0.2, 0.2)},
+    "yaw 10-45 deg + offset": {"yaw_deg": _sym(10, 45), "offset_x_m": (-0.15, 0.15), "offset_y_m": (-0.2, 0.2)},
     "occluded patches": {"occlusion_patches": (1, 5), "occlusion_radius_m": (0.02, 0.06)},
     "all hard": {"tilt_deg": _sym(10, 25), "pitch_deg": _sym(8, 20), "spin_deg": (-90, 90), "roll_deg": _sym(4, 10),
                  "noise_scale": (1.5, 2.5), "border_wave_amplitude_m": (0.008, 0.02), "label_speckle": (0.2, 0.4),
