@@ -47,6 +47,7 @@ from test_oakd_support import (
     W,
     NoDevices,
     SignaturePipeline,
+    UncalibratedDevice,
     calibration,
     device_info,
     expected_intrinsics,
@@ -439,6 +440,16 @@ def test_open_of_a_busy_device_is_a_device_error(monkeypatch):
     NoDevices([device_info("1.3", ok, "14442C10")], device_error="X_LINK_DEVICE_ALREADY_IN_USE").install(monkeypatch)
     with pytest.raises(OakDDeviceError, match="close the other program"):
         OakDCamera(OakDConfig()).open()
+
+
+def test_open_of_a_device_without_calibration_says_so_and_closes_it(monkeypatch):
+    ok = dai.XLinkError_t.X_LINK_SUCCESS
+    dev = UncalibratedDevice()
+    NoDevices([device_info("1.3", ok, "14442C10")], device=dev).install(monkeypatch)
+    cam = OakDCamera(OakDConfig())
+    with pytest.raises(OakDCalibrationError, match="OAK-D 14442C10: no calibration for camera CAM_A .*factory or user calibration"):
+        cam.open()
+    assert dev.closed and not cam.is_open
 
 
 def test_building_the_config_never_searches(monkeypatch):

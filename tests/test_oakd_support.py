@@ -95,11 +95,31 @@ def device_info(name, status, dev_id=""):
     )
 
 
-class NoDevices:
-    """Stands in for depthai's device search, so open() runs its real code with no discovery."""
+class UncalibratedDevice:
+    """A connected device whose EEPROM holds no calibration (depthai then returns an empty handler)."""
 
-    def __init__(self, infos=(), device_error: str | None = None):
+    def __init__(self):
+        self.closed = False
+
+    def getDeviceId(self):
+        return "14442C10"
+
+    def readCalibration(self):
+        return dai.CalibrationHandler()
+
+    def close(self):
+        self.closed = True
+
+
+class NoDevices:
+    """Stands in for depthai's device search, so open() runs its real code with no discovery.
+
+    ``device``, if given, is what connecting to a found device returns (else it raises ``device_error``).
+    """
+
+    def __init__(self, infos=(), device_error: str | None = None, device=None):
         self.infos, self.device_error, self.searches = list(infos), device_error, 0
+        self.opened = device
 
     def install(self, monkeypatch):
         def search():
@@ -107,6 +127,8 @@ class NoDevices:
             return self.infos
 
         def device(*args, **kwargs):
+            if self.opened is not None:
+                return self.opened
             raise RuntimeError(self.device_error or "unexpected device open in a test")
 
         monkeypatch.setattr(dai.Device, "getAllConnectedDevices", staticmethod(search))
