@@ -417,8 +417,11 @@ class TeachService:
         check = validate_for_play(
             rec, robot_identity=robot_identity(robot), pos_min=robot.pos_min, pos_max=robot.pos_max, cfg=self.cfg
         )
+        here_scan, here_warnings = (None, []) if on_body else self._same_place(rec)
         traj, extra = self.plan_replay(rec, speed=speed, on_body=on_body)
-        new_body_frame, new_scan = extra.pop("_body_frame", None), extra.pop("_scan", None)
+        new_body_frame, new_scan = extra.pop("_body_frame", None), extra.pop("_scan", here_scan)
+        if new_body_frame is None and new_scan is not None:
+            new_body_frame = new_scan.body_frame
         problems = traj.check_limits()
         if problems:
             raise AppError(f"replay of '{name}' violates a limit: {problems[0]} ({len(problems)} problem(s))")
@@ -431,11 +434,31 @@ class TeachService:
             "taught_utc": rec.meta.get("started_utc", ""),
             "duration_taught_s": round(rec.duration_s, 6),
             "measured_rate_hz": round(check.measured_rate_hz, 3),
-            "warnings": check.warnings + extra.pop("warnings", []),
+            "warnings": check.warnings + here_warnings + extra.pop("warnings", []),
             **extra,
         }
         summary = self.d.load_program(traj, meta, body_frame=new_body_frame, scan=new_scan)
         return {"program": summary, "warnings": meta["warnings"], "recording": rec.info()["name"]}
+
+    def _same_place(self, rec: Recording) -> tuple[Any, list[str]]:
+        """A joint replay moves the tool where it moved at teach time: refuse it unless the person
+        lies where they lay then (the body frames compared in the robot base frame, within the
+        daemon's body-move tolerances). Returns the fresh scan the program is checked against."""
+        from app.safety import safety_config
+
+        old_bf, old_c2b = rec.body_frame, rec.camera_to_base
+        if old_bf is None or old_c2b is None:
+            return None, ["taught without a scan: whether the person lies where they were taught is not checked"]
+        new = self.d.take_scan()
+        safety = getattr(self.d, "safety", None) or safety_config(self.d.cfg)
+        dist_m, angle_deg = _in_base(old_bf, old_c2b).difference(_in_base(new.body_frame, self.d.robot.camera_to_base))
+        if not (dist_m * 1000.0 <= safety.body_move_tolerance_mm and angle_deg <= safety.body_turn_tolerance_deg):
+            raise AppError(
+                f"recording '{rec.name}': the person lies {dist_m * 1000:.1f} mm / {angle_deg:.1f} deg from where it was "
+                f"taught (tolerance {safety.body_move_tolerance_mm:g} mm / {safety.body_turn_tolerance_deg:g} deg); "
+                "'massage play --on-body' carries the motion onto the person as they lie now"
+            )
+        return new, []
 
     def plan_replay(self, rec: Recording, *, speed: float, on_body: bool) -> tuple[Any, dict[str, Any]]:
         """The trajectory of a replay (not yet a program) and what the program meta should say."""
@@ -504,3 +527,12 @@ class TeachService:
             "_scan": new,
         }
         return traj, extra
+
+
+def _in_base(body_frame: Any, camera_to_base: np.ndarray) -> Any:
+    """The body frame with the robot base in place of the camera: p_body = R' p_base + T'."""
+    from planning.plan import BodyFrame
+
+    c2b = np.asarray(camera_to_base, dtype=np.float64)
+    r = body_frame.rotation @ c2b[:3, :3].T
+    return BodyFrame(rotation=r, translation=body_frame.translation - r @ c2b[:3, 3])

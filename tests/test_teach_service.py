@@ -378,3 +378,32 @@ def test_the_real_planner_keeps_the_odd_rate_recordings_timing(tmp_path, robot):
     steep = (q1 - q_taught[0, 1] > 0.02) & (q_taught[-1, 1] - q1 > 0.02)  # the middle 70 % of the motion
     pace = np.polyfit(t_replay[steep], tau[steep], 1)[0]
     assert pace == pytest.approx(1.0, abs=2e-3), pace
+
+
+@pytest.fixture(scope="module")
+def moved_scan_record():
+    """The person of scan_record (seed 5), lying 30 mm further along the table."""
+    from drivers.camera.synthetic import random_scene, render_scene
+    from planning.body_frame import PerceptionConfig, estimate_body_frame
+
+    base = random_scene(5)
+    frame, _ = render_scene(random_scene(5, offset_x_m=base.offset_x_m + 0.03))
+    est = estimate_body_frame(frame, PerceptionConfig())
+    return FakeScanRecord(frame=frame, body_frame=est.body_frame, confidence=est.confidence, estimate=est)
+
+
+def test_a_joint_replay_needs_the_person_where_they_were_taught(service, fake_planner, moved_scan_record, scan_record):
+    """play (without --on-body) repeats the taught joints, so the tool goes where it went then: with the
+    person lying elsewhere now it is refused (a refusal of the moment, exit 1), naming --on-body."""
+    d = service.d
+    d.commands["teach_start"]({"name": "here"})
+    time.sleep(0.3)
+    d.commands["teach_stop"]({})
+    d._scan = moved_scan_record
+    r = run(d, "play", {"name": "here"})
+    assert not r["ok"] and "bad_input" not in r, r
+    assert re.search(r"the person lies (29|30|31)\.\d mm / \d\.\d deg from where it was taught .*--on-body", r["error"]), r["error"]
+    assert fake_planner == [] and d.programs == []
+    d._scan = scan_record  # back where they were: the program is checked against this fresh scan
+    assert run(d, "play", {"name": "here"})["ok"]
+    assert d.programs[0][2] is scan_record.body_frame
