@@ -85,6 +85,20 @@ def robot_config(cfg: dict[str, Any]) -> RobotConfig:
     return config.build(RobotConfig, cfg.get("robot", {}), "robot")
 
 
+def _check_urdf_xml(path: Path) -> None:
+    """A readable XML file whose root is <robot>, else a one-line ConfigError."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise ConfigError(f"robot.urdf: {path}: not valid XML ({e})") from None
+    except OSError as e:
+        raise ConfigError(f"robot.urdf: {path}: cannot read ({e.strerror or e})") from None
+    if root.tag != "robot":
+        raise ConfigError(f"robot.urdf: {path}: not a URDF file (the root element is <{root.tag}>, not <robot>)")
+
+
 def _urdf_path(name: str) -> Path:
     path = Path(name)
     if path.is_absolute():
@@ -110,6 +124,7 @@ class RobotModel:
         path = _urdf_path(cfg.urdf)
         if not path.is_file():
             raise ConfigError(f"robot.urdf: {path}: no such URDF file")
+        _check_urdf_xml(path)  # urdfdom prints its own parse errors to stderr: catch them first
         try:
             model = pin.buildModelFromUrdf(str(path))
         except Exception as e:  # pinocchio raises ValueError/RuntimeError with a long text

@@ -96,19 +96,31 @@ def test_frame_stem():
     assert EXAMPLE_FRAME.name == "example.frame.npz"
 
 
+def fake_motion(prepare):
+    """app.trajectory_output with its planning replaced by ``prepare`` (the real name checks)."""
+    from app.trajectory_output import check_output_path
+
+    return types.SimpleNamespace(prepare_trajectory=prepare, check_output_path=check_output_path)
+
+
 def test_trajectory_is_written_through_the_motion_hook(tmp_path, frames, monkeypatch, capsys):
     calls = []
 
-    def write_trajectory(plan, cfg_dict, path, png=False):
-        calls.append((plan.frame, sorted(cfg_dict), Path(path), png))
-        Path(path).write_bytes(b"traj")
-        return {"duration_s": 12.5}
+    class Prepared:
+        def write(self, path):
+            Path(path).write_bytes(b"traj")
+            return {"duration_s": 12.5}
 
-    monkeypatch.setitem(sys.modules, "app.trajectory_output", types.SimpleNamespace(write_trajectory=write_trajectory))
+    def prepare_trajectory(plan, cfg_dict, png=False, config_file=None):
+        calls.append((plan.frame, sorted(cfg_dict), png))
+        assert files_in(tmp_path) == []  # computed before anything is written
+        return Prepared()
+
+    monkeypatch.setitem(sys.modules, "app.trajectory_output", fake_motion(prepare_trajectory))
     code = main(["plan", str(frames[0]), "--out", str(tmp_path / "p.json"), "--trajectory", str(tmp_path / "t.npz")])
     assert code == 0
-    assert calls and calls[0][2] == tmp_path / "t.npz" and "strokes" in calls[0][1] and calls[0][3] is False
-    assert "trajectory -> " in capsys.readouterr().out
+    assert calls and "strokes" in calls[0][1] and calls[0][2] is False
+    assert f"trajectory -> {tmp_path / 't.npz'} (duration_s 12.5)" in capsys.readouterr().out
     assert files_in(tmp_path) == ["p.json", "t.npz"]
 
 
@@ -255,9 +267,30 @@ def test_trajectory_without_the_motion_planner_is_refused(tmp_path, capsys, fram
 def test_a_failing_trajectory_writes_no_plan(tmp_path, capsys, frames, monkeypatch):
     from planning import PlanningError
 
-    def write_trajectory(plan, cfg_dict, path, png=False):
-        raise PlanningError("stroke 'spine_right' point 3: unreachable")
+    def prepare_trajectory(plan, cfg_dict, png=False, config_file=None):
+        raise PlanningError("stroke 0 'spine_right' (right arm), point 3: unreachable")
 
-    monkeypatch.setitem(sys.modules, "app.trajectory_output", types.SimpleNamespace(write_trajectory=write_trajectory))
+    monkeypatch.setitem(sys.modules, "app.trajectory_output", fake_motion(prepare_trajectory))
     expect_refusal(capsys, ["plan", frames[0], "--out", tmp_path / "o" / "p.json", "--trajectory",
-                            tmp_path / "o" / "t.npz"], "unreachable", tmp_path / "o")
+                            tmp_path / "o" / "t.npz", "--png"], "d01.frame.npz: motion: stroke 0 'spine_right'", tmp_path)
+    assert not (tmp_path / "o").exists()  # not even the output folder
+
+
+def test_a_refused_motion_writes_nothing(tmp_path, capsys, frames):
+    """The real motion planner refusing (every pose "too close to a singularity"): one line
+    naming the stroke and the point, exit 2, no plan, no trajectory, no picture, no folder."""
+    cfg = tmp_path / "strict.toml"
+    cfg.write_text("[robot]\nmin_singular_value = 0.5\n")
+    expect_refusal(capsys, ["plan", frames[0], "--out", tmp_path / "o" / "p.json", "--trajectory", tmp_path / "o" / "t.npz",
+                            "--png", "--config", cfg], "point 0: approach pose too close to a singularity", tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_trajectory_names_are_refused_before_planning(tmp_path, capsys, frames):
+    (tmp_path / "adir").mkdir()
+    for name, message in ((tmp_path / "o" / "t.txt", "must end in .npz"), (tmp_path / "adir", "is a folder; --trajectory")):
+        expect_refusal(capsys, ["plan", frames[0], "--out", tmp_path / "o" / "p.json", "--trajectory", name], message,
+                       tmp_path / "o")
+    expect_refusal(capsys, ["plan", frames[0], "--out", tmp_path / "o" / "p.npz", "--trajectory", tmp_path / "o" / "p.npz"],
+                   "the same file as the plan", tmp_path / "o")
+    assert not (tmp_path / "o").exists() and files_in(tmp_path / "adir") == []

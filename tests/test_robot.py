@@ -177,13 +177,19 @@ def test_bad_robot_config_is_a_clear_error(table, message):
         load_robot(cfg)
 
 
-def test_bad_urdf_is_a_clear_error(tmp_path):
+def test_bad_urdf_is_a_clear_error(tmp_path, capfd):
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot name='x'><link name='a'/><joint name='j' type='revolute'>")
     cfg = config.load()
     cfg["robot"] = {**cfg["robot"], "urdf": str(bad)}
-    with pytest.raises(ConfigError, match="bad.urdf"):
+    with pytest.raises(ConfigError, match=r"bad.urdf: not valid XML \(no element found: line 1"):
         load_robot(cfg)
+    other = tmp_path / "other.urdf"
+    other.write_text("<sdf version='1.6'><model name='m'/></sdf>")
+    cfg["robot"] = {**cfg["robot"], "urdf": str(other)}
+    with pytest.raises(ConfigError, match="other.urdf: not a URDF file .the root element is <sdf>"):
+        load_robot(cfg)
+    assert capfd.readouterr().err == ""  # the one-line error is all: urdfdom's own stderr lines never come
     small = tmp_path / "small.urdf"
     small.write_text("""<robot name="one"><link name="base"/><link name="l1"/>
       <joint name="lift" type="prismatic"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/>

@@ -10,8 +10,9 @@ command of the daemon (the same as ``massage scan --plan``): the daemon scans, p
 program, and waits in PLANNED for ``massage start``. With
 ``--out`` it takes one frame; with ``--out-dir`` any number, each plan named after its frame
 (``d01.frame.npz`` → ``DIR/d01.json``, and ``DIR/d01.png`` with ``--png``; ``--out P.json``
-puts the picture at ``P.png``). ``--trajectory`` (one frame only) also times the plan into
-a joint trajectory with the motion planner (``app.trajectory_output``).
+puts the picture at ``P.png``). ``--trajectory`` (one frame only, a .npz name) also times the plan into
+a joint trajectory with the motion planner (``app.trajectory_output``), computed in memory
+with the plan; a refused motion writes neither.
 
 All or nothing: every frame is loaded and planned (and the trajectory computed) before the
 first file is written, so a bad frame among several writes no file at all; each file is
@@ -88,16 +89,19 @@ def _outputs(args: argparse.Namespace, frames: list[Path]) -> list[tuple[Path, P
     return result
 
 
-def _trajectory_writer() -> Any:
-    try:
-        from app.trajectory_output import write_trajectory
+def _trajectory_output() -> Any:
+    """app.trajectory_output (prepare_trajectory, check_output_path), or a clear AppError."""
+    import importlib
+
+    try:  # through sys.modules, so a build (or a test) can leave the motion planner out
+        trajectory_output = importlib.import_module("app.trajectory_output")
     except ModuleNotFoundError as e:
         if e.name in ("app.trajectory_output",):
             raise AppError(
                 "--trajectory needs the motion planner (app/trajectory_output.py), which this build lacks"
             ) from None
         raise
-    return write_trajectory
+    return trajectory_output
 
 
 def _ask_daemon(args: argparse.Namespace) -> int:
@@ -133,7 +137,12 @@ def run(args: argparse.Namespace) -> int:
     except config.ConfigError as e:
         # a bad value may come from the user's file or the shipped defaults: name the file
         raise config.ConfigError(f"{args.config or config.DEFAULT_CONFIG}: {e}") from None
-    write_trajectory = _trajectory_writer() if args.trajectory is not None else None
+    motion = _trajectory_output() if args.trajectory is not None else None
+    if motion is not None:
+        traj_path = motion.check_output_path(args.trajectory, "--trajectory")
+        taken = {p.resolve() for pair in outputs for p in pair if p is not None}
+        if traj_path.resolve() in taken:
+            raise AppError(f"{traj_path}: --trajectory names the same file as the plan or its picture")
 
     # plan everything first: a bad frame anywhere writes nothing
     results = []
@@ -153,10 +162,15 @@ def run(args: argparse.Namespace) -> int:
 
         pictures = [plan_figure_png(scan, result) for scan, result in results]
     summary = None
-    if write_trajectory is not None:
-        traj_path = Path(args.trajectory)
+    if motion is not None:  # planned in memory: a refused motion leaves no file and no folder
+        from planning import PlanningError
+
+        try:
+            prepared = motion.prepare_trajectory(results[0][1].plan, cfg_dict, args.png, args.config)
+        except PlanningError as e:
+            raise type(e)(f"{frames[0]}: motion: {e}") from None
         _make_folder(traj_path.parent)
-        summary = write_trajectory(results[0][1].plan, cfg_dict, traj_path, args.png)
+        summary = prepared.write(traj_path)
 
     for i, ((scan, result), (plan_path, png_path)) in enumerate(zip(results, outputs)):
         _make_folder(plan_path.parent)
@@ -165,8 +179,8 @@ def run(args: argparse.Namespace) -> int:
             write_bytes(png_path, pictures[i])
         print(_summary_line(result.plan, plan_path, png_path))
     if summary is not None:
-        extra = ", ".join(f"{k} {v}" for k, v in summary.items() if isinstance(v, (int, float, str)))
-        print(f"trajectory -> {args.trajectory}" + (f" ({extra})" if extra else ""))
+        extra = ", ".join(f"{k} {v}" for k, v in summary.items() if isinstance(v, (int, float, str)) and k != "file")
+        print(f"trajectory -> {traj_path}" + (f" ({extra})" if extra else ""))
     return 0
 
 

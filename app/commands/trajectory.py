@@ -33,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.trajectory_output import write_trajectory
+    from app.trajectory_output import check_output_path, write_trajectory
     from planning.plan import Plan
 
     plan_path = Path(args.plan)
@@ -46,13 +46,9 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, UnicodeDecodeError) as e:
         raise AppError(f"{plan_path}: cannot read: {e}") from None
     plan = Plan.from_json(text, where=str(plan_path))
-    out = Path(args.out)
-    if out.is_dir():
-        raise AppError(f"{out}: is a folder; --out names the trajectory file")
-    if out.suffix != ".npz":
-        raise AppError(f"{out}: the trajectory file must end in .npz")
+    out = check_output_path(args.out)
     cfg = config.load(args.config)
-    summary = write_trajectory(plan, cfg, out, png=args.png)
+    summary = write_trajectory(plan, cfg, out, png=args.png, config_file=args.config)
     strokes = ", ".join(f"{s['name']} {s['arm']} {s['mean_speed_mm_s']:.0f} mm/s" for s in summary["strokes"])
     picture = f", {summary['picture']}" if "picture" in summary else ""
     print(f"{plan_path.name}: {summary['duration_s']:.1f} s, {summary['samples']} samples, planned in "
