@@ -1072,11 +1072,7 @@ def _replay_phase(robot: RobotModel, lim: _Limits, q_path: np.ndarray, t_path: n
             k = int(np.argmax(np.abs(spline(dense, {"velocity": 1, "acceleration": 2, "jerk": 3}[what])[:, j])))
             raise PlanningError(f"{where}: at this speed joint {robot.joint_names[j]} reaches {what} {value[j]:.3g} "
                                 f"(limit {limit[j]:.3g}) at t = {dense[k]:.2f} s of the recording; play it slower")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r_acc = float(np.min(np.where(d1 > 1e-12, (_SAMPLE_MARGIN * lim.acc - d2) / d1, np.inf)))
-        r_jerk = float(np.min(np.where(d1 > 1e-12, (_SAMPLE_MARGIN * lim.jerk - d3 - 3 * d2 * r_acc) / d1, np.inf)))
-    r_acc = min(r_acc, 50.0)
-    r_jerk = min(r_jerk, 1000.0)
+    r_acc, r_jerk = _warp_limits(d1, d2, d3, lim)
     if not (r_acc > 0 and r_jerk > 0):
         raise PlanningError(f"{where}: the taught motion leaves no acceleration margin to start and stop it; play it slower")
     prof = path_profile(t_end, 1.0, r_acc, r_jerk, where)
@@ -1085,6 +1081,33 @@ def _replay_phase(robot: RobotModel, lim: _Limits, q_path: np.ndarray, t_path: n
     q[0], q[-1] = spline(0.0), spline(t_end)
     code = 2 if len(arms) == 2 else ARM_CODE[arms[0]] if arms else -1
     return Phase(q, qd, qdd, PHASE_CODE["replay"], 0, np.full(len(q), code, np.int8), where)
+
+
+def _warp_limits(d1: np.ndarray, d2: np.ndarray, d3: np.ndarray, lim: _Limits) -> tuple[float, float]:
+    """Limits a, j on |tau''| and |tau'''| of the time warp tau(t) (0 <= tau' <= 1) of a path
+    whose joint derivatives peak at d1, d2, d3 (per joint, in the path's own time), such that
+    q(tau(t)) keeps |qdd| <= d2 + d1 a and |qddd| <= d3 + 3 d2 a + d1 j inside the margins.
+
+    The two share the jerk budget (3 d2 a), so the largest a the acceleration limit allows may
+    leave the ramp no jerk at all: of a ladder of values of a this takes the one whose ramp from
+    rest to full rate (1/a + a/j, or 2/sqrt(j) when a is never reached) is the shortest. (0, 0) if none is feasible."""
+    acc_budget = _SAMPLE_MARGIN * lim.acc - d2
+    jerk_budget = _SAMPLE_MARGIN * lim.jerk - d3
+    moving = d1 > 1e-12
+    if not np.any(moving):
+        return 50.0, 1000.0
+    if np.any(acc_budget[moving] <= 0) or np.any(jerk_budget[moving] <= 0):
+        return 0.0, 0.0
+    a_max = min(float(np.min(acc_budget[moving] / d1[moving])), 50.0)
+    best, best_ramp = (0.0, 0.0), math.inf
+    for a in a_max * np.geomspace(1.0, 1e-3, 31):
+        j = min(float(np.min((jerk_budget[moving] - 3.0 * d2[moving] * a) / d1[moving])), 1000.0)
+        if j <= 0:
+            continue
+        ramp = 1.0 / a + a / j if a * a <= j else 2.0 / math.sqrt(j)  # rest to rate 1
+        if ramp < best_ramp:
+            best, best_ramp = (float(a), j), ramp
+    return best
 
 
 def _play(robot: RobotModel, cfg: MotionConfig, q_path: np.ndarray, t_path: np.ndarray, start_q, name: str,

@@ -224,9 +224,6 @@ def test_record_then_replay_reproduces_path_and_timing(taught, speed):
     assert path_max <= tracking
 
 
-@pytest.mark.xfail(strict=True, reason="planning/program.py _replay_phase takes the largest start/stop ramp "
-                   "acceleration the acceleration limit allows and leaves the ramp no jerk: normal teach "
-                   "sessions are refused at full speed with 'no acceleration margin' (reported; remove this mark with the fix)")
 @pytest.mark.parametrize("seed", [5001, 5002, 5005])
 def test_a_normal_teach_session_plays_at_full_speed(seed):
     """The simulated hand's guided motion (as the bridge plays it in teach mode, the daemon test's seed),

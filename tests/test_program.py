@@ -417,10 +417,21 @@ def test_joint_path_replays_with_the_taught_timing(robot, mcfg):
     qr = traj.q[replay]
     # once up to speed, every millisecond is one taught millisecond
     assert len(t) <= replay.sum() <= len(t) + 1500
+    # the taught time of a replayed sample, from joint 4 (0.15 sin(pi t / 2), monotonic over 1..3 s):
+    # 200 replayed milliseconds around the middle are 200 taught ones (the warp's rate is 1 less the
+    # whole-millisecond rounding of its duration, at most 1 ms in 4 s), and there the replay is the
+    # taught motion itself (the middle sample may fall between two taught ones)
     mid = len(qr) // 2
-    k = int(np.argmin(np.linalg.norm(q - qr[mid], axis=1)))
-    np.testing.assert_allclose(qr[mid + 200], q[k + 200], atol=1e-5)
-    np.testing.assert_allclose(qr[mid - 200], q[k - 200], atol=1e-5)
+    home4 = robot.home_q[4]
+
+    def taught_time(x):
+        return 2.0 - 2.0 / np.pi * np.arcsin(np.clip((x - home4) / 0.15, -1.0, 1.0))
+
+    tau = taught_time(qr[[mid - 200, mid, mid + 200], 4])
+    assert 1.5 < tau[1] < 2.5
+    np.testing.assert_allclose(np.diff(tau), [0.2, 0.2], atol=0.2 * 0.001 / 4.0)
+    for i, tk in zip((mid - 200, mid, mid + 200), tau):
+        np.testing.assert_allclose(qr[i, 2], robot.home_q[2] + 0.25 * (1 - np.cos(2 * np.pi * tk / 4.0)) / 2, atol=1e-5)
     np.testing.assert_allclose(qr[[0, -1]], q[[0, -1]], atol=1e-5)
     seq = [int(p) for p in traj.phase_of_sample[np.concatenate([[True], np.diff(traj.phase_of_sample) != 0])]]
     assert seq == [PHASE_CODE[p] for p in ("approach", "descend", "replay", "lift_off", "retreat")]
