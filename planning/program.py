@@ -806,15 +806,20 @@ class _Builder:
         """The whole program, sample by sample: finite, limits, path following, clearance
         (a point-to-point move that :meth:`move` already checked at the same stride, on the
         same samples, is not checked twice)."""
-        def phase_at(k: int) -> Phase:
-            i = int(np.searchsorted(starts, k, side="right") - 1)
-            return self.phases[max(i, 0)]
+        def where_at(k: int) -> str:
+            """The phase of sample k, and on a stroke (or descent, lift-off) the stroke's point."""
+            i = max(int(np.searchsorted(starts, k, side="right") - 1), 0)
+            p = self.phases[i]
+            for arm, (path, s_arm) in p.refs.items():
+                point = path.point_at(float(s_arm[min(max(k - starts[i], 0), len(s_arm) - 1)]))
+                if point >= 0:
+                    return f"{p.where} ({arm} arm), point {point}"
+            return p.where
 
         with self.clock("limit check"):
             problems = traj.check_limits()
         if problems:
-            k = _first_sample(problems)
-            raise PlanningError(f"{phase_at(k).where}: {problems[0]}")
+            raise PlanningError(f"{where_at(_first_sample(problems))}: {problems[0]}")
         tcps = {"left": traj.tcp_left, "right": traj.tcp_right}
         limit_p, limit_a = 0.5e-3, math.radians(1.0)
         cos_a = math.cos(limit_a)

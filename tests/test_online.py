@@ -128,6 +128,43 @@ def test_stop_from_any_phase_ends_on_the_path_within_limits(traj, robot, mcfg):
         assert len(q) - at < 3000, phase  # a controlled stop takes at most a few seconds, here
 
 
+@pytest.mark.parametrize("during", ["pausing", "resuming"])
+def test_stop_in_the_middle_of_a_pause_or_a_resume_is_controlled(traj, robot, mcfg, during):
+    """A stop while the rate is still changing (half-way through braking for a pause, or
+    half-way back up to speed after one): it ends stopped, on the path, within every limit."""
+    at = int(np.flatnonzero(traj.phase_of_sample == PHASE_CODE["approach"])[300])
+    runner = ProgramRunner(traj, robot, mcfg)
+    out, taus = [], []
+
+    def tick():
+        taus.append(runner.time_s)
+        q = runner.next_setpoint()
+        if q is not None:
+            out.append(q)
+        return q
+
+    for _ in range(at):
+        tick()
+    runner.pause()
+    while runner.rate > 0.5 if during == "pausing" else runner.state != "paused":
+        tick()
+    if during == "resuming":
+        runner.resume()
+        while runner.rate < 0.5:
+            tick()
+    assert 0.3 < runner.rate < 0.7 and runner.state == ("pausing" if during == "pausing" else "running")
+    runner.stop()
+    stop_at = len(out)
+    while tick() is not None:
+        assert len(out) - stop_at < 3000  # a controlled stop takes at most a few seconds, here
+    q = np.array(out)
+    assert runner.state == "stopped"
+    assert on_plan(traj, q, np.array(taus[: len(q)])) < 1e-6
+    v, a, j = fd_ratio(q, robot)
+    assert v <= 1.0 and a <= 1.0 and j <= 1.0 + 1e-6, (during, v, a, j)
+    assert np.max(np.abs(q[-1] - q[-3])) < 1e-9
+
+
 def test_stop_while_paused_ends_at_once(traj, robot, mcfg):
     runner = ProgramRunner(traj, robot, mcfg)
     q, _, states = run(runner, {2000: "pause", 5000: "stop"})

@@ -377,6 +377,32 @@ def test_gap_in_a_stroke_is_refused(robot, mcfg):
         plan_motion(dataclasses.replace(plan, strokes=[dataclasses.replace(plan.strokes[0], points=pts)]), robot, mcfg)
 
 
+@pytest.mark.parametrize("fault, message", [
+    (lambda q, k: q.__setitem__((slice(k, None), 3), q[k:, 3] + 1e-6),  # a 1 urad step of the elbow
+     r"joint left_elbow: jerk \(finite difference\) [\d.e+]+ beyond 40 at sample (\d+)"),
+    (lambda q, k: q.__setitem__((k, 3), np.nan), r"'q' has NaN or infinity at sample (\d+)"),
+])
+def test_a_violated_limit_or_nan_is_refused_naming_the_stroke_and_the_point(robot, mcfg, monkeypatch, fault, message):
+    """The final check of the 1 kHz samples is the backstop: a stroke phase that comes out with
+    a jump or a NaN refuses the whole program, naming the stroke, its point and the sample."""
+    import planning.program as program
+
+    real = program.path_phase
+
+    def faulty(*args, **kwargs):
+        phase = real(*args, **kwargs)
+        if args[6] == "stroke":
+            fault(phase.q, len(phase.q) // 2)
+        return phase
+
+    monkeypatch.setattr(program, "path_phase", faulty)
+    plan = synthetic_plan(strokes=paper_strokes()[3:4])
+    with pytest.raises(PlanningError, match=r"^stroke 0 'lower_back' \(left arm\), point (\d+): " + message) as e:
+        plan_motion(plan, robot, mcfg)
+    point = int(e.value.args[0].split("point ")[1].split(":")[0])
+    assert 15 <= point <= 26  # the middle of the stroke's 41 points
+
+
 def test_bad_start_and_empty_plans_are_refused(robot, mcfg):
     plan = synthetic_plan(strokes=paper_strokes()[3:4])
     start = robot.home_q.copy()
