@@ -109,7 +109,7 @@ class ExecutionStats:
     ended_by: str = ""
     underruns: int = 0
     host_stalls: int = 0  # supervisor ticks later than HOST_STALL_S: this process did not run
-    longest_stall_ms: float = 0.0
+    longest_stall_ms: float = 0.0  # the latest supervisor tick of the run, beyond its period, over 100 ms or not
 
     def to_dict(self) -> dict[str, Any]:
         end = self.ended_s if self.ended_s is not None else time.time()
@@ -344,13 +344,13 @@ class Execution:
                 break
             now = time.monotonic()
             gap = now - last_tick - SUPERVISOR_PERIOD_S
+            self.stats.longest_stall_ms = max(self.stats.longest_stall_ms, gap * 1000.0)
             if gap > HOST_STALL_S:
                 # this process itself stalled: its feedback and force readers need a moment to catch up too
                 stall_end = now
                 if gap > fb_timeout_ms / 2000.0:
                     long_stall_end = now
                 self.stats.host_stalls += 1
-                self.stats.longest_stall_ms = max(self.stats.longest_stall_ms, gap * 1000.0)
             last_tick = now
             # the bridge: feedback, its faults, and the stream
             fb = hw.feedback(fb_timeout_ms)

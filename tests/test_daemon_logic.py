@@ -44,12 +44,34 @@ def test_full_session_ends_idle_with_statistics(rig: Rig):
     assert rig.daemon._last_run["strokes_done"] == 2
     assert rig.daemon._last_run["ended_by"] == "finished"
     assert rig.daemon._last_run["peak_force_n"] == pytest.approx(10.0, abs=1.0)  # 2 N/mm x 5 mm
+    assert rig.daemon._last_run["longest_stall_ms"] > 0.0  # the latest tick, however short
     wait_until("the last state change", lambda: rig.states[-1:] == ["IDLE"])
     assert rig.states[:3] == ["SCANNING", "PLANNED", "APPROACH"]
     assert "STROKING" in rig.states and rig.states[-2:] == ["RETREAT", "IDLE"]
     assert_no_jump(rig.bridge.trace)
     np.testing.assert_allclose(rig.bridge.q, HOME, atol=1e-9)
 
+
+def test_a_stall_of_this_process_is_counted_in_the_run_statistics(rig: Rig):
+    """A supervisor tick 250 ms late (this process did not run) is one host stall over 100 ms, and
+    the longest gap says how long it was; the bridge rides through it and the run finishes."""
+    import sys
+
+    latest, stalled = rig.bridge.latest, []
+
+    def stalling_latest(max_age_ms: float = 100.0):  # type: ignore[no-untyped-def]
+        if not stalled and rig.daemon.state is State.STROKING and sys._getframe(2).f_code.co_name == "_loop":
+            stalled.append(True)
+            time.sleep(0.25)
+        return latest(max_age_ms)
+
+    rig.bridge.latest = stalling_latest  # type: ignore[method-assign]
+    plan_and_start(rig)
+    wait_state(rig, State.STROKING)
+    wait_state(rig, State.IDLE, timeout_s=15)
+    run = rig.daemon._last_run
+    assert stalled and run["ended_by"] == "finished"
+    assert run["host_stalls"] >= 1 and run["longest_stall_ms"] >= 240.0, run
 
 def test_illegal_commands_are_rejected_with_reasons(rig: Rig):
     for name, needle in [("start", "scan and plan first"), ("pause", "scan and plan first"),
