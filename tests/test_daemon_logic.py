@@ -315,6 +315,8 @@ def test_the_fourth_bridge_stop_in_one_program_holds(rig: Rig):
     wait_state(rig, State.FAULT)
     assert "the bridge stopped 4 times in this program" in wait_fault_with(rig, "hold")["message"]
     assert rig.bridge.calls.count("clear_fault") == 3
+    # a hold enters FAULT at once; the supervisor keeps the run's statistics when it ends, just after
+    wait_until("the run's statistics", lambda: rig.daemon._last_run is not None)
     assert rig.daemon._last_run["ended_by"] == "bridge"
 
 
