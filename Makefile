@@ -23,7 +23,7 @@ test: setup
 
 bench: setup
 	$(PY) -m pip install -q -e '.[bench]'
-	@echo "benchmarks: see tools/README.md"
+	@echo "benchmarks: see tools/README.md (each tool has --help)"
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
