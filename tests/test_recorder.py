@@ -234,7 +234,7 @@ def test_kill_9_during_recording_loses_at_most_100_ms_and_the_next_start_recover
             return any(r.get("event") == "recording" for r in reports)
 
         _wait(started, 20, "the recorder process to open the recording")
-        policies = _thread_policies(proc.pid)
+        policies, recorder_pid = _thread_policies(proc.pid), proc.pid
         pub = FeedbackPublisher(daemon, batch=10).start()  # 10 ms batches, as the daemon sends them
         time.sleep(1.207)  # 7 ms into a batch: those 7 samples count as lost too
         kill_at = time.monotonic()
@@ -281,8 +281,9 @@ def test_kill_9_during_recording_loses_at_most_100_ms_and_the_next_start_recover
     # not; only the BLAS pool that numpy starts at import, before the priority is set, stays normal
     if "cannot use SCHED_FIFO" not in first_err:
         normal = [key for key, policy in policies.items() if policy != (os.SCHED_FIFO, 10)]
-        assert any(name.startswith("rx-") for _, name in policies) and (proc.pid, "python") not in normal, policies
-        assert all(name == "python" for _, name in normal) and len(normal) <= max(1, (os.cpu_count() or 2) - 1), policies
+        main = next(name for tid, name in policies if tid == recorder_pid)  # "python" or "python3", as started
+        assert any(name.startswith("rx-") for _, name in policies) and (recorder_pid, main) not in normal, policies
+        assert all(name == main for _, name in normal) and len(normal) <= max(1, (os.cpu_count() or 2) - 1), policies
     # the recorder's share plus one batch period of the daemon (its teach_batch_ms, 10 ms): the
     # publisher here is a normal-priority test thread, which a loaded machine may itself hold up
     assert recorder_ms + 10.0 <= 100.0, first_err
