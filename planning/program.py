@@ -227,6 +227,10 @@ def p2p_phase(robot: RobotModel, lim: _Limits, q_from: np.ndarray, q_to: np.ndar
     return Phase(s.p, s.v, s.a, PHASE_CODE[phase], stroke=stroke, where=where, in_air=ARMS)
 
 
+# a tool in the air may dip this far below the height the clearance rule asks of it (IK
+# residuals, the cubic between knots, sampling every few ms)
+_AIR_SLACK_M = 0.002
+
 # the sampled joint values may reach this fraction of the offline limits: the continuous
 # motion between two 1 ms samples can peak a little higher than the samples
 _SAMPLE_MARGIN = 0.98
@@ -672,13 +676,15 @@ class _Builder:
         raise PlanningError(f"{where}: {why}, and raising the torso does not help")
 
     def _clear(self, phase: Phase, body: BodyModel, tcps: dict[str, np.ndarray] | None = None, every: int = 5) -> str | None:
-        """None if every tool of the phase stays ``min_clearance_mm`` above the body (checked
-        every ``every`` ms: at most a few mm of tool travel; ``tcps``: the poses if known)."""
+        """None if every tool of the phase keeps clear of the body (checked every ``every`` ms:
+        at most a few mm of tool travel; ``tcps``: the poses if known): never lower than the
+        lower of its two ends, up to ``approach_offset_mm`` (less ``_AIR_SLACK_M``), and never
+        below ``min_clearance_mm``. A move between strokes so stays the approach offset up."""
         with self.clock("clearance"):
             return self._clearance(phase, body, tcps, every)
 
     def _clearance(self, phase: Phase, body: BodyModel, tcps: dict[str, np.ndarray] | None, every: int) -> str | None:
-        need = self.cfg.min_clearance_mm * 1e-3
+        floor = self.cfg.min_clearance_mm * 1e-3
         q = phase.q[::every]
         for arm in phase.in_air:
             cols = [0, *ARM_COLUMNS[arm]]
@@ -688,12 +694,15 @@ class _Builder:
                 q_arm = q
             if tcps is not None:
                 pts = tcps[arm][::every, :3, 3][: len(q_arm)]
+                ends = tcps[arm][[0, -1], :3, 3]
             else:
                 pts = self.robot.fk_batch_arm(q_arm, arm)[:, :3, 3]
+                ends = self.robot.fk_batch_arm(phase.q[[0, -1]], arm)[:, :3, 3]
             h = body.clearance(pts)
+            need = max(floor, min(self.cfg.approach_offset_mm * 1e-3, float(np.min(body.clearance(ends)))) - _AIR_SLACK_M)
             if np.any(h < need):
                 return (f"the {arm} tool would pass {float(np.min(h)) * 1e3:.0f} mm from the body "
-                        f"(at least {self.cfg.min_clearance_mm:g} mm in the air)")
+                        f"(at least {need * 1e3:.0f} mm in the air here)")
         return None
 
     # the speeds of the three kinds of path, as (v, a, j) in metres

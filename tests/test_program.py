@@ -287,18 +287,25 @@ def test_by_side_program_uses_one_arm_per_stroke(robot, mcfg):
     assert set(traj.stroke_of_sample[right]) == {0}
 
 
-def test_tools_in_the_air_keep_clear_of_the_body(programs, robot, mcfg):
+@pytest.mark.parametrize("name", ["default", "seed11", "seed23", "noisy"])
+def test_tools_in_the_air_stay_the_approach_offset_above_the_body(programs, robot, mcfg, name):
+    assert_in_the_air_above_the_approach_offset(*programs[name], robot, mcfg)
+
+
+def assert_in_the_air_above_the_approach_offset(plan, traj, robot, mcfg):
+    """Approach, transfer (a path, or an arm going home and the next joining point-to-point)
+    and retreat, and an idle arm: never lower above the skin than the approach offset
+    (less 2 mm of IK, spline and sampling slack), whatever the phase."""
     from planning.tool_path import BodyModel
 
-    plan, traj = programs["default"]
     c = robot.camera_to_base
     body = BodyModel(np.concatenate([s.points for s in plan.strokes]) @ c[:3, :3].T + c[:3, 3],
                      np.concatenate([s.normals for s in plan.strokes]) @ c[:3, :3].T)
     air = np.isin(traj.phase_of_sample, [PHASE_CODE["approach"], PHASE_CODE["transfer"], PHASE_CODE["retreat"]])
     for k, tcp in enumerate((traj.tcp_left, traj.tcp_right)):
         idle = traj.stroke_of_arm[:, k] < 0
-        h = body.clearance(tcp[(air | idle)][::7, :3, 3])
-        assert h.min() >= mcfg.min_clearance_mm * 1e-3 - 1e-4
+        h = body.clearance(tcp[(air | idle)][:, :3, 3])
+        assert h.min() >= mcfg.approach_offset_mm * 1e-3 - 2e-3, (plan.frame, k, h.min())
 
 
 def test_start_configuration_is_honoured(robot, mcfg):
@@ -661,3 +668,6 @@ def test_massage_plan_with_trajectory_on_the_example_frame(tmp_path):
     assert traj.check_limits() == []
     plan = Plan.from_json((tmp_path / "plan.json").read_text())
     assert set(np.unique(traj.stroke_of_arm[traj.stroke_of_arm >= 0])) == set(range(len(plan.strokes)))
+    # on this frame the right arm going home after the spine pair would dip to 30 mm above
+    # the skin in plain joint space: the torso lifts it over instead
+    assert_in_the_air_above_the_approach_offset(plan, traj, load_robot(config.load()), motion_config(config.load()))
