@@ -237,7 +237,7 @@ def test_calibration_recovers_a_known_transform_and_reports_residuals(tmp_path, 
     base[3] += [0.02, 0.0, 0.0]
     (tmp_path / "moved.json").write_text(json.dumps([{"camera": c.tolist(), "base": b.tolist()} for c, b in zip(cam, base)]))
     assert cal.main([str(tmp_path / "moved.json")]) == 1
-    assert "pair 3 is off by" in capsys.readouterr().err
+    assert "pair 4 (of 12, in file order) is off by 18.1 mm" in capsys.readouterr().err  # the fit takes a share
 
 
 def test_calibration_scale_and_no_reflection():
@@ -257,6 +257,7 @@ def test_calibration_scale_and_no_reflection():
     ("0,0,1,0,0,1\n1,0,1\n", ".csv", "line 2: expected 6 numbers"),
     ("0,0,1,0,0,1\n1,0,x,1,0,1\n", ".csv", "line 2: not six numbers"),
     ("0,0,nan,0,0,1\n", ".csv", "line 1: NaN"),
+    ("1,0,x,1,0,1\n0,0,1,0,0,1\n", ".csv", "line 1: not six numbers"),  # no header: a broken first pair
     ("[{\"camera\": [0, 0]}]", ".json", "item 0: needs 'camera' and 'base'"),
     ("{", ".json", "not valid JSON"),
 ])

@@ -6,7 +6,8 @@ Touch markers with the tool (TCP positions from the robot's FK, in the base fram
 the same markers in the camera (3D points from the depth image, in the camera frame): at
 least 3 pairs, not all on one line; more pairs, spread over the work volume, average out
 the noise. PAIRS.csv has one pair per line: ``cam_x, cam_y, cam_z, base_x, base_y, base_z``
-in metres (a header line and ``#`` comments are skipped). A .json file may instead hold
+in metres (a header line before the first pair and ``#`` comments are skipped). Pairs are
+numbered from 1 in file order in the report. A .json file may instead hold
 ``[{"camera": [x, y, z], "base": [x, y, z]}, ...]``.
 
 It prints the transform p_base = R p_cam + t as the 4x4 ``camera_to_base`` for config
@@ -66,8 +67,8 @@ def read_pairs(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         try:
             values = [float(f) for f in fields]
         except ValueError:
-            if not rows and lineno == 1 or all(not _is_number(f) for f in fields):
-                continue  # a header
+            if not rows and all(not _is_number(f) for f in fields):
+                continue  # a header (before the first pair; a line with some numbers is a broken pair)
             raise CalibrationError(f"{path}: line {lineno}: not six numbers: {line!r}") from None
         if len(values) != 6:
             raise CalibrationError(f"{path}: line {lineno}: expected 6 numbers (cam x y z, base x y z), got {len(values)}")
@@ -151,8 +152,9 @@ def report(transform: np.ndarray, res: np.ndarray, scale: float, with_scale: boo
     lines.append(f"# or, with camera_to_base = []: camera_to_base_xyz_m = [{xyz}], camera_to_base_rpy_deg = [{rpy}]")
     if with_scale:
         lines.append(f"# fitted scale {scale:.5f} (1 = the depth scale agrees with the robot's)")
-    lines.append(f"# residuals of {len(res)} pairs, mm: " + " ".join(f"{r * 1e3:.2f}" for r in res))
-    lines.append(f"# RMS {math.sqrt(float(np.mean(res**2))) * 1e3:.2f} mm, max {float(res.max()) * 1e3:.2f} mm (pair {int(res.argmax())})")
+    lines.append(f"# residuals of pairs 1..{len(res)}, mm: " + " ".join(f"{r * 1e3:.2f}" for r in res))
+    lines.append(f"# RMS {math.sqrt(float(np.mean(res**2))) * 1e3:.2f} mm, max {float(res.max()) * 1e3:.2f} mm "
+                 f"(pair {int(res.argmax()) + 1})")
     return "\n".join(lines)
 
 
@@ -162,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scale", action="store_true", help="also fit a scale (Umeyama), as a check of the depth scale")
     p.add_argument("--max-residual-mm", type=float, default=3.0, help="exit 1 if any pair is off by more (default 3)")
     args = p.parse_args(argv)
+    if not (math.isfinite(args.max_residual_mm) and args.max_residual_mm > 0):
+        print(f"calibrate_camera: error: --max-residual-mm must be a positive number of mm, got {args.max_residual_mm}",
+              file=sys.stderr)
+        return 2
     try:
         cam, base = read_pairs(args.pairs)
         transform, scale = solve(cam, base, args.scale)
@@ -171,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     res = residuals(transform, cam, base, scale)
     print(report(transform, res, scale, args.scale))
     if float(res.max()) * 1e3 > args.max_residual_mm:
-        print(f"calibrate_camera: pair {int(res.argmax())} is off by {float(res.max()) * 1e3:.1f} mm "
+        print(f"calibrate_camera: pair {int(res.argmax()) + 1} (of {len(res)}, in file order) is off by {float(res.max()) * 1e3:.1f} mm "
               f"(> {args.max_residual_mm:g} mm): a marker mismatched or moved?", file=sys.stderr)
         return 1
     return 0
