@@ -141,22 +141,29 @@ def test_singular_pose_is_refused(robot):
         solve_path(robot, "left", robot.fk_arm(q, "left")[None], q, None, SETTINGS)
 
 
-def test_joint_limits_are_respected(robot):
-    # a pose that needs the elbow beyond +-180 deg on this branch: IK stops at the limit
+def test_joint_limits_are_respected(robot, monkeypatch):
+    """IK never leaves the joint limits, from any seed; a pose that needs a joint beyond its
+    limit is refused as unreachable within the limits, not solved outside them."""
     q = robot.home_q.copy()
     cols = ARM_COLUMNS["left"]
     q_far = q.copy()
-    q_far[cols[2]] = math.pi - 0.01
+    q_far[cols[2]] = math.pi - 0.01  # the elbow 0.6 deg inside its +180 deg limit
     target = robot.fk_arm(q_far, "left")
-    target[:3, 3] += robot.fk_arm(q_far, "left")[:3, 0] * 0.0
-    res = solve(robot, "left", target, q_far, SETTINGS)
-    assert robot.within_limits(res.q)
+    rng = np.random.default_rng(9)
     for _ in range(20):
-        rng = np.random.default_rng(9)
         seed = q.copy()
         seed[cols] = rng.uniform(robot.pos_min[cols], robot.pos_max[cols])
         res = solve(robot, "left", target, seed, SETTINGS)
         assert robot.within_limits(res.q)
+    # the same pose with the elbow's limit 20 deg tighter: refused, and the answer stays inside
+    monkeypatch.setattr(robot, "pos_max", robot.pos_max.copy())
+    robot.pos_max[cols[2]] = math.pi - math.radians(20)
+    seed = q_far.copy()
+    seed[cols[2]] = robot.pos_max[cols[2]]
+    res = solve(robot, "left", target, seed, SETTINGS)
+    assert not res.converged and res.at_limit and robot.within_limits(res.q)
+    with pytest.raises(IKError, match=r"point 0: unreachable within the joint limits"):
+        solve_path(robot, "left", target[None], seed, None, SETTINGS)
 
 
 @pytest.mark.parametrize("arm", ["left", "right"])
