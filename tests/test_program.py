@@ -212,6 +212,32 @@ def test_smoothed_normals_stay_close_to_a_smooth_skin(programs, robot, mcfg):
         assert worst <= 3.0, (plan.strokes[i].name, worst)
 
 
+def tool_tilt_rates_deg_per_mm(traj: Trajectory, plan: Plan, robot, window_m=0.01) -> dict[str, float]:
+    """Per stroke: the largest turn of the tool axis over ``window_m`` of travel, per mm."""
+    out = {}
+    for i, st in enumerate(plan.strokes):
+        tcp, _, _ = stroke_samples(traj, plan, robot, i)
+        travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(tcp[:, :3, 3], axis=0), axis=1))])
+        z = tcp[np.searchsorted(travelled, np.arange(0.0, travelled[-1], window_m)), :3, 2]
+        turn = np.degrees(np.arccos(np.clip(np.sum(z[1:] * z[:-1], axis=1), -1.0, 1.0)))
+        out[st.name] = float(turn.max()) / (window_m * 1e3)
+    return out
+
+
+def test_the_tools_tilt_rate_is_bounded_on_a_noisy_skin(robot, mcfg):
+    """With little normal smoothing the noisy skin's normals turn fast; the tool's axis turns at
+    most max_tilt_rate_deg_per_mm (plus what the 0.2 deg tracking tolerance allows over 10 mm),
+    and without the bound it would turn much faster (the check has teeth)."""
+    plan = synthetic_plan(5, noise=True)
+    rough = dataclasses.replace(mcfg, normal_smoothing_mm=3.0, max_tilt_rate_deg_per_mm=0.25)
+    slack = 2 * rough.max_normal_error_deg / 10.0
+    bounded = tool_tilt_rates_deg_per_mm(plan_motion(plan, robot, rough), plan, robot)
+    assert max(bounded.values()) <= 0.25 + slack, bounded
+    free = tool_tilt_rates_deg_per_mm(plan_motion(plan, robot, dataclasses.replace(rough, max_tilt_rate_deg_per_mm=100.0)),
+                                      plan, robot)
+    assert max(free.values()) > 2 * (0.25 + slack), free
+
+
 def test_tool_x_runs_along_the_stroke(programs, robot):
     plan, traj = programs["default"]
     for i, st in enumerate(plan.strokes):

@@ -1,6 +1,6 @@
 <?xml version="1.0"?>
 <!--
-  massage-robot default: two UR5e-like 6-DOF arms hanging from a torso that one vertical
+  massage-robot default: two UR5e-like 6-DOF arms on the front of a torso that one vertical
   linear axis (the lift) carries above the massage table. 13 joints: lift, left arm, right arm.
 
   Frames (all right-handed, metres, radians):
