@@ -414,6 +414,8 @@ def test_gap_in_a_stroke_is_refused(robot, mcfg):
     (lambda q, k: q.__setitem__((slice(k, None), 3), q[k:, 3] + 1e-6),  # a 1 urad step of the elbow
      r"joint left_elbow: jerk \(finite difference\) [\d.e+]+ beyond 40 at sample (\d+)"),
     (lambda q, k: q.__setitem__((k, 3), np.nan), r"'q' has NaN or infinity at sample (\d+)"),
+    (lambda q, k: q.__setitem__((k, 3), math.pi + 1e-3),  # beyond the elbow's +-180 deg
+     r"joint left_elbow: position 3.14259 beyond \[-3.14159, 3.14159\] at sample (\d+)"),
 ])
 def test_a_violated_limit_or_nan_is_refused_naming_the_stroke_and_the_point(robot, mcfg, monkeypatch, fault, message):
     """The final check of the 1 kHz samples is the backstop: a stroke phase that comes out with

@@ -48,7 +48,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE",
                    help="config file overriding config/default.toml ([perception], [strokes])")
     p.add_argument("--png", action="store_true", help="also write a picture of each plan next to it (.png)")
-    p.add_argument("--trajectory", metavar="TRAJ.npz", help="also write the timed joint trajectory (one frame only)")
+    p.add_argument("--trajectory", metavar="TRAJ.npz",
+                   help="also write the timed 1 kHz joint trajectory ([robot], [motion]; one frame only; with --png "
+                   "also its picture TRAJ.motion.png)")
     daemon = p.add_argument_group("without FRAME and output: ask the running daemon to scan and plan")
     daemon.add_argument("--strokes", metavar="NAMES", help="comma-separated stroke names to plan")
     daemon.add_argument("--max-strokes", type=int, metavar="N", help="plan at most N strokes")
