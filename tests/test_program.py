@@ -238,6 +238,19 @@ def test_the_tools_tilt_rate_is_bounded_on_a_noisy_skin(robot, mcfg):
     assert max(free.values()) > 2 * (0.25 + slack), free
 
 
+@pytest.mark.parametrize("speed_mm_s", [20.0, 100.0])
+def test_the_stroke_runs_at_the_configured_tool_speed(robot, mcfg, speed_mm_s):
+    """The ends of the massage range: the tool along the stroke cruises at the configured
+    speed (finite differences of the TCP), never faster, within the path acceleration."""
+    plan = synthetic_plan(strokes=paper_strokes()[3:4])
+    cfg = dataclasses.replace(mcfg, stroke_speed_mm_s=speed_mm_s)
+    tcp, _, _ = stroke_samples(plan_motion(plan, robot, cfg), plan, robot, 0)
+    speed = np.linalg.norm(np.diff(tcp[:, :3, 3], axis=0), axis=1) / DT_S * 1e3
+    assert speed.max() <= speed_mm_s * 1.005
+    assert np.median(speed) >= speed_mm_s * 0.99
+    assert np.abs(np.diff(speed)).max() / DT_S <= cfg.stroke_acc_mm_s2 * 1.05
+
+
 def test_tool_x_runs_along_the_stroke(programs, robot):
     plan, traj = programs["default"]
     for i, st in enumerate(plan.strokes):
@@ -246,6 +259,9 @@ def test_tool_x_runs_along_the_stroke(programs, robot):
         move /= np.linalg.norm(move, axis=1, keepdims=True)
         along = np.sum(move * tcp[:-1:50, :3, 0][: len(move)], axis=1)
         assert np.median(along) > 0.95, st.name
+        # the rotation about the tool axis is smooth: no jump of the heading between samples
+        turn = np.degrees(np.arccos(np.clip(np.sum(tcp[1:, :3, 0] * tcp[:-1, :3, 0], axis=1), -1.0, 1.0)))
+        assert turn.max() < 0.25, (st.name, turn.max())
 
 
 def test_program_is_continuous_and_starts_and_ends_at_home(programs, robot):
