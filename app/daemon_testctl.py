@@ -1,7 +1,7 @@
 """Test-only fault injection over zenoh: ``massage/test/*`` queryables acting on the simulators.
 
 Declared only when ``[daemon] test_controls = true`` (off by default, never on a robot), so
-that tests can drive a daemon running as its own process through the faults of issue 5:
+that tests can drive a daemon running as its own process through the safety faults:
 the person moves, the camera is lost, the force goes over the limit, the bridge faults.
 Each replies ``{"ok": true, ...}`` or ``{"ok": false, "error": ...}`` like a command.
 """

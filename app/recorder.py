@@ -9,7 +9,7 @@ thread inside the daemon. It listens to
   ``{"event": "abort", "name": ...}`` (teaching could not start) deletes it;
 - ``massage/teach/joints``: the 1 kHz encoder feedback (see :mod:`app.recording_format`).
 
-Nothing recorded is lost (issue 6):
+Nothing recorded is lost:
 
 - zenoh callbacks only queue; one writer thread owns the file, so a burst never blocks zenoh;
 - the open MCAP chunk lives only in memory (platform notes, mcap section), so the writer

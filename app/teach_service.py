@@ -2,7 +2,7 @@
 
 The daemon imports this module at start and calls :func:`install` (its extension hook).
 
-Teach (issue 6): ``teach_start {"name", "operator", "scan"}`` scans the person (so the
+Teach: ``teach_start {"name", "operator", "scan"}`` scans the person (so the
 recording holds the body frame and the scan of the body it was taught on), announces the
 session on ``massage/teach/session``, waits until a recorder (the daemon's own, or a
 ``massage recorder`` process) has opened ``NAME.mcap.part``, and only then puts the bridge

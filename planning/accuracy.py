@@ -1,4 +1,4 @@
-"""Accuracy of a plan against ground truth (the issue-2 targets), for benchmarks and tests.
+"""Accuracy of a plan against ground truth (the perception targets), for benchmarks and tests.
 
 The truth is what ``../shared/datasets/makehuman-backs/*.truth.npz`` and the synthetic
 camera's ``SceneTruth.to_npz_dict()`` hold: ``camera_from_body_R`` (columns = body axes in
@@ -200,7 +200,7 @@ def evaluate_plan(plan: Plan, truth: Truth, mesh: MeshQuery | None = None) -> di
     return out
 
 
-#: the issue-2 targets: measure -> limit (all "at most")
+#: the perception targets: measure -> limit (all "at most")
 TARGETS = {
     "x_axis_deg": 1.0,
     "lateral_mean_mm": 3.0,

@@ -225,7 +225,7 @@ def test_bus_load_arithmetic_known_answers() -> None:
     assert load[0].nominal == pytest.approx((2 * 139e-6 + 0.2 * 111e-6) / 1e-3)
     c = profile_load(classic2)
     assert c[0].frames_per_s == pytest.approx(9200)  # 4 setpoint + 4 position + 1 status per ms, heartbeats
-    assert c[0].worst > 1.0  # the two-bus layout does not fit a 1 Mbit/s bus at 1 kHz
+    assert c[0].worst > 1.0  # the two-bus layout (one per arm) does not fit a 1 Mbit/s bus at 1 kHz
 
 
 def test_classic_feedback_never_joins_parts_of_different_ticks() -> None:

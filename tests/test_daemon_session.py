@@ -1,7 +1,7 @@
 """The daemon as a real subprocess, with the simulated bridge as its own process, over zenoh.
 
 One daemon serves a sequence of sessions (each test leaves it IDLE): a full session, every
-illegal command, and the faults of issue 5 injected through the test-only controls
+illegal command, and the safety faults injected through the test-only controls
 (``[daemon] test_controls``): the person moves, the camera is lost, the force goes over the
 limit, E-stop. After each the robot ends held or retreated with no position jump, and the
 daemon stays alive. Then SIGTERM in the middle of a stroke ends it cleanly (exit 0), and a

@@ -1,7 +1,7 @@
 """The labels seam: how a labeller turns unlabelled OAK-D frames into frames the planner takes.
 
-A test labeller (depth-band labels, registered for the test only) stands in for the one a later
-issue brings; the camera is a host-fed OAK-D or a depthai recording, never a device."""
+A test labeller (depth-band labels, registered for the test only) stands in for a real
+one; the camera is a host-fed OAK-D or a depthai recording, never a device."""
 
 from __future__ import annotations
 

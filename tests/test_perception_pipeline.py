@@ -1,6 +1,6 @@
 """The whole pipeline on synthetic scans with truth, and the accuracy metrics themselves.
 
-The issue-2 targets are the assertions (x axis <= 1 deg, vertical-stroke lateral error
+The perception targets are the assertions (x axis <= 1 deg, vertical-stroke lateral error
 <= 3 mm mean, contact <= 1.5 mm p95, normals <= 3 deg median and <= 10 deg p95), over a
 seeded sweep of bodies, views and noise from drivers.camera.synthetic.random_scene.
 """

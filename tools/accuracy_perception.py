@@ -1,4 +1,4 @@
-"""Accuracy of `massage plan` against ground truth (issue 2 targets), per scan.
+"""Accuracy of `massage plan` against ground truth (the perception targets), per scan.
 
     python tools/accuracy_perception.py [DATASET_DIR] [--synthetic N] [--seed0 S] [--config FILE] [--json OUT]
     python tools/accuracy_perception.py --stress N [--conditions NAME,...] [--seed0 S] [--config FILE] [--json OUT]

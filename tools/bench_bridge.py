@@ -20,7 +20,7 @@ It reports the host's send-time jitter (the streamer's wake-up periods), the bri
 minimum, underruns (target 0), bus load (measured from the frames the host saw, and the
 arithmetic), tracking error, the simulator's own lateness, and the E-stop latency:
 
-- the issue's figure (target <= 2 ms): from the host's send of the E-stop until the bridge
+- the E-stop latency proper (target <= 2 ms): from the host's send of the E-stop until the bridge
   holds, i.e. until the bridge's first tick after the frame, which drops the buffered
   setpoints, starts the jerk-limited stop and reports ESTOP. The host's send time and the
   bridge's tick time (``sim-bridge --stats`` prints them) are both ``time.monotonic()``,
@@ -174,7 +174,7 @@ def estop_trials(client: BridgeClient, n: int) -> tuple[list[float], np.ndarray,
 
 
 def one_way_ms(sends: list[float], estops: list[list[float | None]]) -> tuple[np.ndarray, np.ndarray]:
-    """E-stop latency as the issue defines it, from the host's send times and the bridge's
+    """E-stop latency proper (sent -> the bridge holds), from the host's send times and the bridge's
     own record (``sim-bridge --stats``: [received, applied] per E-stop, time.monotonic(),
     i.e. CLOCK_MONOTONIC, one clock for both processes): (sent -> the bridge's tick that
     applied it, sent -> the bridge took the frame), ms."""
@@ -334,7 +334,7 @@ def main() -> int:
     if sends:
         applied, received = one_way_ms(sends, json.loads(record[0]) if record else [])
         print(
-            f"E-stop latency (the issue's: host sends the E-stop -> the bridge holds, i.e. the bridge's next tick "
+            f"E-stop latency (host sends the E-stop -> the bridge holds, i.e. the bridge's next tick "
             f"drops its buffer, starts the stop and reports ESTOP; both ends on CLOCK_MONOTONIC), n={len(applied)}: "
             f"median {pct(applied, 50):.2f} ms, p90 {pct(applied, 90):.2f} ms, max {mx(applied):.2f} ms "
             f"(target <= 2 ms: {'met' if len(applied) and applied.max() <= 2.0 else 'NOT met'}); of which sent -> the bridge "

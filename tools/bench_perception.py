@@ -1,4 +1,4 @@
-"""Speed of the perception pipeline (issue 2 target: <= 20 ms median per 640x480 frame, one core).
+"""Speed of the perception pipeline (target: <= 20 ms median per 640x480 frame, one core).
 
     python tools/bench_perception.py [FRAME_OR_DIR ...] [--repeat N] [--synthetic N]
 

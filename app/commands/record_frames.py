@@ -1,4 +1,4 @@
-"""`massage record-frames`: write frame files (the perception issue's .npz format) from any camera.
+"""`massage record-frames`: write frame files (the .npz frame format of drivers/camera/frame_file.py) from any camera.
 
     massage record-frames --camera NAME [--config FILE] --out DIR [--count N | --seconds S]
 

@@ -119,7 +119,7 @@ def validate_arrays(
     labels: Any = None,
     label_names: Any = None,
 ) -> None:
-    """The frame contract of the perception issue, as one function shared by every reader."""
+    """The frame contract, as one function shared by every reader."""
 
     def fail(msg: str) -> None:
         raise FrameFormatError(f"{where}: {msg}")

@@ -36,7 +36,7 @@ class Labeller(Protocol):
     def label(self, frame: RGBDFrame) -> RGBDFrame: ...
 
 
-#: name -> (module, class with ``from_config(options)``); the labeller issue adds entries
+#: name -> (module, class with ``from_config(options)``); each labeller adds its entry
 LABELLERS: dict[str, tuple[str, str]] = {}
 
 
