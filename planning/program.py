@@ -632,6 +632,9 @@ class _Builder:
         self.tps = cfg.tool_path_settings()
         self.phases: list[Phase] = []
         self.clock = StageClock()
+        # move() results by (from, to, phase, where, body?): a task retried with another lift
+        # or wrist turn repeats the moves before it (an arm going home) exactly
+        self._moves: dict[tuple, list[Phase] | PlanningError] = {}
         _TRACK_TOL[0] = cfg.max_tracking_error_mm * 1e-3
         _TRACK_TOL[1] = math.radians(cfg.max_normal_error_deg)
 
@@ -651,12 +654,25 @@ class _Builder:
         """Joint-space point-to-point to ``q_to``. If that would pass too close to the body,
         the lift first raises the torso (every tool goes straight up, no IK involved), the
         arms move up there, and the lift lowers it onto ``q_to``."""
+        key = (self.q.tobytes(), np.asarray(q_to, float).tobytes(), phase, where, body is None)
+        if key not in self._moves:
+            try:
+                self._moves[key] = self._plan_move(q_to, phase, where, body)
+            except PlanningError as e:
+                self._moves[key] = e
+        done = self._moves[key]
+        if isinstance(done, PlanningError):
+            raise done
+        for p in done:
+            self.add(p)
+
+    def _plan_move(self, q_to: np.ndarray, phase: str, where: str, body: BodyModel | None) -> list[Phase]:
+        """The phases of :meth:`move`, not yet added."""
         first = p2p_phase(self.robot, self.lim, self.q, q_to, phase, where, clock=self.clock)
         why = None if body is None else self._clear(first, body)
         if why is None:
             first.clearance_checked = body is not None  # the final check need not repeat it
-            self.add(first)
-            return
+            return [first]
         top = self.robot.pos_max[0]
         for rise in (2.0, 4.0):
             rise_m = min(rise * self.cfg.approach_offset_mm * 1e-3, top - max(self.q[0], q_to[0]))
@@ -669,10 +685,8 @@ class _Builder:
             middle = p2p_phase(self.robot, self.lim, up_from, up_to, phase, where, clock=self.clock)
             if self._clear(middle, body) is None:
                 middle.clearance_checked = True
-                self.add(p2p_phase(self.robot, self.lim, self.q, up_from, phase, where, clock=self.clock))
-                self.add(middle)
-                self.add(p2p_phase(self.robot, self.lim, up_to, q_to, phase, where, clock=self.clock))
-                return
+                return [p2p_phase(self.robot, self.lim, self.q, up_from, phase, where, clock=self.clock), middle,
+                        p2p_phase(self.robot, self.lim, up_to, q_to, phase, where, clock=self.clock)]
         raise PlanningError(f"{where}: {why}, and raising the torso does not help")
 
     def _clear(self, phase: Phase, body: BodyModel, tcps: dict[str, np.ndarray] | None = None, every: int = 5) -> str | None:
