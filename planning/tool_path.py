@@ -71,6 +71,14 @@ class PosePath:
         # per segment rotation vectors, for geodesic interpolation
         rel = np.einsum("nji,njk->nik", self.rotations[:-1], self.rotations[1:])
         self._omega = rotvec_log_batch(rel) if len(rel) else np.zeros((0, 3))
+        # per segment, for the interpolation by gathers (take: several times faster than
+        # fancy indexing of rows): start, step and the tool z axis
+        seg = np.diff(self.s)
+        self._seg_ok = seg > 0
+        self._seg = np.where(self._seg_ok, seg, 1.0)
+        self._z = np.ascontiguousarray(self.rotations[:, :, 2])
+        self._dpos = np.diff(self.positions, axis=0)
+        self._dz = np.diff(self._z, axis=0)
 
     @property
     def length(self) -> float:
@@ -86,10 +94,12 @@ class PosePath:
 
     def _locate(self, s_query):
         s_query = np.clip(np.asarray(s_query, float), 0.0, self.s[-1])
-        i = np.clip(np.searchsorted(self.s, s_query, side="right") - 1, 0, len(self.s) - 2)
-        seg = self.s[i + 1] - self.s[i]
-        u = np.where(seg > 0, (s_query - self.s[i]) / np.where(seg > 0, seg, 1.0), 0.0)
-        return i, u
+        i = np.searchsorted(self.s, s_query, side="right")
+        i -= 1
+        np.clip(i, 0, len(self.s) - 2, out=i)
+        u = s_query - self.s.take(i)
+        u /= self._seg.take(i)
+        return i, np.where(self._seg_ok.take(i), u, 0.0)
 
     def positions_at(self, s_query) -> np.ndarray:
         i, u = self._locate(s_query)
@@ -110,9 +120,12 @@ class PosePath:
         """:meth:`positions_at` and :meth:`zaxis_at` with one search (the path checks)."""
         i, u = self._locate(s_query)
         u = u[:, None]
-        p0, z0 = self.positions[i], self.rotations[i, :, 2]
-        pos = p0 + u * (self.positions[i + 1] - p0)
-        z = z0 + u * (self.rotations[i + 1, :, 2] - z0)
+        pos = self._dpos.take(i, axis=0)
+        pos *= u
+        pos += self.positions.take(i, axis=0)
+        z = self._dz.take(i, axis=0)
+        z *= u
+        z += self._z.take(i, axis=0)
         z /= np.linalg.norm(z, axis=1, keepdims=True)
         return pos, z
 
@@ -126,8 +139,8 @@ class PosePath:
     def poses_at(self, s_query) -> np.ndarray:
         i, u = self._locate(np.atleast_1d(s_query))
         out = np.zeros((len(i), 4, 4))
-        out[:, :3, :3] = np.einsum("nij,njk->nik", self.rotations[i], _exp_batch(self._omega[i] * u[:, None]))
-        out[:, :3, 3] = self.positions[i] + u[:, None] * (self.positions[i + 1] - self.positions[i])
+        out[:, :3, :3] = np.einsum("nij,njk->nik", self.rotations.take(i, axis=0), _exp_batch(self._omega.take(i, axis=0) * u[:, None]))
+        out[:, :3, 3] = self.positions.take(i, axis=0) + u[:, None] * self._dpos.take(i, axis=0)
         out[:, 3, 3] = 1.0
         return out
 
