@@ -194,8 +194,11 @@ def test_full_session(daemon: DaemonProcess):
     d = daemon
     status = d.cmd("status")
     assert status["state"] == "IDLE" and status["extensions"].get("app.teach_service") in ("installed", "not installed")
+    s_scan = d.t.mark()[0]
     scan = d.cmd("scan")["scan"]
     assert scan["confidence"] > 0.5
+    # the scan's own SCANNING -> IDLE may still be on its way: counted before the session's are
+    wait_telemetry(d, "the scan's state changes", lambda: [s["state"] for s in d.t.states[s_scan:]] == ["SCANNING", "IDLE"])
     for attempt in range(3):
         s0, j0, f0 = d.t.mark()
         program = d.cmd("plan", {"strokes": ONE})["program"]
