@@ -197,12 +197,19 @@ class ChainFK:
             if kind == "R":
                 c, s = cos_sin(q[:, col])
                 c0, c1 = cols[0], cols[1]
-                x = c0 * (c if signs[0] > 0 else -c)
-                x += c1 * (s if signs[1] > 0 else -s)
-                y = c1 * (c if signs[1] > 0 else -c)
-                y -= c0 * (s if signs[0] > 0 else -s)
+                # the columns' signs carried through (negation is exact): s0 c0 c + s1 c1 s is
+                # s0 (c0 c + c1 s) for equal signs, s0 (c0 c - c1 s) for opposite ones
+                x = c0 * c
+                y = c1 * c
+                c0 *= s  # the old columns are not used again (cols holds fresh arrays)
+                c1 *= s
+                if signs[0] == signs[1]:
+                    x += c1
+                    y -= c0
+                else:
+                    x -= c1
+                    y += c0
                 cols[0], cols[1] = x, y
-                signs[0] = signs[1] = 1.0
             else:
                 pos += cols[2] * (q[:, col] if signs[2] > 0 else -q[:, col])
         _translate(pos, cols, signs, self.tip_trans)
