@@ -75,6 +75,7 @@ class ProgramRunner:
         self.qd = np.zeros_like(self.q)
         self.qdd = np.zeros_like(self.q)
         self.ticks = 0
+        self.rate_fallbacks = 0  # ticks on which Ruckig refused and the rate ramped linearly
 
     # ------------------------------------------------------------------ commands
     def pause(self) -> None:
@@ -184,8 +185,11 @@ class ProgramRunner:
             result = self._otg.update(inp, self._out)
         except self._ruckig.RuckigError:
             result = None
-        if result is None or result == self._ruckig.Result.Finished:
+        if result == self._ruckig.Result.Finished:
             self._r, self._rd, self._rdd = self._target, 0.0, 0.0
+            return
+        if result != self._ruckig.Result.Working:
+            self._ramp_rate(v_cap)
             return
         r = float(self._out.new_position[0])
         self._rd = float(self._out.new_velocity[0])
@@ -195,6 +199,19 @@ class ProgramRunner:
             if (r == 0.0 and self._target == 0.0) or (r == 1.0 and self._target == 1.0):
                 self._rd = self._rdd = 0.0
         self._r = r
+
+    def _ramp_rate(self, v_cap: float) -> None:
+        """Should Ruckig ever refuse a step: the rate ramps linearly to its target at the cap on
+        its derivative, so the joints keep within their acceleration limits (the caps' own
+        definition) and the robot never jumps; only the jerk of the ramp's corners is unbounded."""
+        self.rate_fallbacks += 1
+        step = v_cap * DT_S
+        r = self._r + min(step, max(-step, self._target - self._r))
+        self._rd = (r - self._r) / DT_S
+        self._rdd = 0.0
+        self._r = r
+        if self._r == self._target:
+            self._rd = 0.0
 
     def _interpolate(self, x: float):
         """Quintic Hermite of the planned q, q', q'' at x ticks (exact at the samples)."""

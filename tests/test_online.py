@@ -197,3 +197,32 @@ def test_status_follows_the_plan(traj, robot, mcfg):
     assert runner.state == "finished"
     runner.pause()  # and when finished
     assert runner.state == "finished" and runner.next_setpoint() is None
+
+
+@pytest.mark.parametrize("failure", ["raises", "error result"])
+def test_a_stop_stays_controlled_if_ruckig_refuses(traj, robot, mcfg, failure):
+    """Should the rate's Ruckig raise or return an error in the middle of a stop, the rate ramps
+    down at its acceleration cap: on the path, within the velocity and acceleration limits, at rest."""
+    import ruckig
+
+    runner = ProgramRunner(traj, robot, mcfg)
+    at = int(np.flatnonzero(traj.phase_of_sample == PHASE_CODE["stroke"])[200])
+    real = runner._otg.update
+    calls = []
+
+    def update(inp, out):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        if len(calls) > 20:  # well into the stop
+            if failure == "raises":
+                raise ruckig.RuckigError("refused")
+            return ruckig.Result.ErrorExecutionTimeCalculation
+        return real(inp, out)
+
+    runner._otg = type("Otg", (), {"update": staticmethod(update)})()
+    q, taus, states = run(runner, {at: "stop"})
+    assert runner.state == "stopped" and runner.rate_fallbacks > 0
+    assert on_plan(traj, q, taus) < 1e-6
+    v, a, _ = fd_ratio(q, robot)
+    assert v <= 1.0 and a <= 1.0, (v, a)
+    # at rest: the rate is 0 and the last step is the ramp's last, under a micro-radian
+    assert runner.rate == 0.0 and runner.next_setpoint() is None and np.max(np.abs(q[-1] - q[-2])) < 1e-6
