@@ -181,6 +181,10 @@ class Trajectory:
         out: list[str] = []
         names = [str(x) for x in self.joint_names]
         q, qd, qdd = self.q, self.qd, self.qdd
+        # the common case in one go: the block checks also fail on a NaN or infinity in q, qd
+        # or qdd, so only t and the tool poses need their own finite sums here
+        if self._within_limits() and all(np.isfinite(getattr(self, k).sum()) for k in ("t", "tcp_left", "tcp_right")):
+            return out
         for key in ("t", "q", "qd", "qdd", "tcp_left", "tcp_right"):
             arr = getattr(self, key)
             if not np.isfinite(arr.sum()) and not np.isfinite(arr).all():  # a sum is one fast pass
@@ -226,7 +230,8 @@ class Trajectory:
     def _within_limits(self, rows: int = 8192) -> bool:
         """True if every check of :meth:`check_limits` passes: the same comparisons, run on
         blocks of ``rows`` samples (plus the 3 after them that the differences need), so
-        that each pass works in the CPU cache."""
+        that each pass works in the CPU cache. False also for a NaN or an infinity in q, qd or
+        qdd (a comparison with NaN is false, and every bound is finite)."""
         tol = {k: LIMIT_TOLERANCE * np.maximum(np.abs(getattr(self, k)), 1.0) for k in ("vel_max", "acc_max", "jerk_max")}
         lo_pos = self.pos_min - LIMIT_TOLERANCE * np.maximum(np.abs(self.pos_min), 1.0)
         hi_pos = self.pos_max + LIMIT_TOLERANCE * np.maximum(np.abs(self.pos_max), 1.0)
@@ -242,14 +247,14 @@ class Trajectory:
             d2 = np.diff(d1, axis=0)
             d3 = np.diff(d2, axis=0)
             hi, lo = column_extrema(self.q[a:b])
-            if np.any(hi > hi_pos) or np.any(lo < lo_pos):
+            if not (np.all(hi <= hi_pos) and np.all(lo >= lo_pos)):
                 return False
             for values, bound in ((self.qd[a:b], vel), (self.qdd[a:b], acc), (d1[:b - a], vel * DT_S),
                                   (np.diff(self.qdd[a:b + 1], axis=0), jerk * DT_S),
                                   (d2[:b - a], acc * DT_S**2), (d3[:b - a], jerk * DT_S**3)):
                 if len(values):
                     hi, lo = column_extrema(values)
-                    if np.any(hi > bound) or np.any(lo < -bound):
+                    if not (np.all(hi <= bound) and np.all(lo >= -bound)):
                         return False
         return True
 
