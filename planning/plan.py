@@ -15,6 +15,10 @@ contract. Keys may be added; these stay:
                   "points":  [[x, y, z], ...],   # camera frame, metres, on the skin
                   "normals": [[nx, ny, nz], ...]  # camera frame, unit, out of the skin
                  }]}
+
+``design`` holds the stroke's parameters from ``[strokes]`` with their units in the names
+(``x_m``, ``y_from_m``, ``radius_m``...) and, for every length, the same value in metres
+under its plain name (``x``, ``y_from``, ``radius``...), as in the contract above.
 """
 
 from __future__ import annotations
@@ -28,6 +32,15 @@ from typing import Any
 import numpy as np
 
 from planning import PlanningError
+
+
+def _design_out(design: Mapping[str, Any]) -> dict[str, Any]:
+    """The design parameters as written: each ``<name>_m`` also as ``<name>`` (metres)."""
+    out = dict(design)
+    for key, value in design.items():
+        if key.endswith("_m") and key[:-2] and key[:-2] not in design:
+            out[key[:-2]] = value
+    return out
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True, eq=False)
@@ -108,7 +121,7 @@ class SkinStroke:
         out = {
             "name": self.name,
             "kind": self.kind,
-            "design": dict(self.design),
+            "design": _design_out(self.design),
             "points": np.round(self.points, 6).tolist(),
             "normals": np.round(self.normals, 6).tolist(),
             "clipped": self.clipped,

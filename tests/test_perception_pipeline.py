@@ -79,6 +79,9 @@ def test_plan_contract_and_round_trip():
     for s in data["strokes"]:
         assert {"name", "kind", "design", "points", "normals", "clipped", "notes"} <= set(s)
         assert len(s["points"]) == len(s["normals"]) >= 2
+    vertical = {s["name"]: s["design"] for s in data["strokes"] if s["kind"] == "vertical"}
+    assert sorted(d["x"] for d in vertical.values()) == [-0.05, 0.05]  # the contract's plain metres
+    assert all(d["x"] == d["x_m"] for d in vertical.values())
     back = Plan.from_json(plan.to_json())
     assert np.allclose(back.body_frame.rotation, plan.body_frame.rotation)
     assert [s.name for s in back.strokes] == [s.name for s in plan.strokes]
