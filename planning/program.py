@@ -245,6 +245,11 @@ class JointSpline:
 
     def __init__(self, x: np.ndarray, c: np.ndarray, const: np.ndarray, moving: np.ndarray):
         self.x, self.c, self.const, self.moving = x, c, const, moving
+        # the moving columns as a slice when they are consecutive (one arm, both arms): a
+        # strided copy instead of a fancy-indexed one in full()
+        mv = np.asarray(moving)
+        run = len(mv) and np.array_equal(mv, np.arange(mv[0], mv[0] + len(mv)))
+        self._cols = slice(int(mv[0]), int(mv[0]) + len(mv)) if run else mv
         # the derivatives' coefficients per interval, so that each is one gather and a Horner step
         self._d1 = (3.0 * c[0], 2.0 * c[1])
         self._d2 = 6.0 * c[0]
@@ -302,7 +307,7 @@ class JointSpline:
         """[n, 13] from the moving joints' ``values`` [n, m]: the rest at ``const`` (or 0 for
         a derivative)."""
         out = np.zeros((len(values), len(self.const))) if derivative else np.repeat(self.const[None], len(values), axis=0)
-        out[:, self.moving] = values
+        out[:, self._cols] = values
         return out
 
     def __call__(self, s) -> np.ndarray:
@@ -710,8 +715,9 @@ class _Builder:
                 pts = tcps[arm][::every, :3, 3][: len(q_arm)]
                 ends = tcps[arm][[0, -1], :3, 3]
             else:
-                pts = self.robot.fk_batch_arm(q_arm, arm)[:, :3, 3]
-                ends = self.robot.fk_batch_arm(phase.q[[0, -1]], arm)[:, :3, 3]
+                # one FK call for the samples and the last one (the first is q_arm[0])
+                tcp = self.robot.fk_batch_arm(np.concatenate([q_arm, phase.q[-1:]]), arm)[:, :3, 3]
+                pts, ends = tcp[:-1], tcp[[0, -1]]
             h = body.clearance(pts)
             need = max(floor, min(self.cfg.approach_offset_mm * 1e-3, float(np.min(body.clearance(ends)))) - _AIR_SLACK_M)
             if np.any(h < need):
@@ -808,13 +814,18 @@ class _Builder:
         """FK of every sample, phase by phase: where an arm and the lift stand still for a
         whole phase (the idle arm during a stroke) one pose is copied; the rest is batched FK."""
         out = []
+        # per phase, which joints stand still (one pass over all 13 columns for both arms)
+        still = []
+        for p in self.phases:
+            hi, lo = column_extrema(p.q)
+            still.append(hi == lo)
         for arm in ARMS:
             cols = [0, *ARM_COLUMNS[arm]]
             tcp = np.empty((len(q), 4, 4))
             moving = []  # [first, last sample) of consecutive phases in which the arm moves: one FK call each
-            for k0, p in zip(starts, self.phases):
+            for k0, p, st in zip(starts, self.phases, still):
                 k1 = k0 + len(p.q)
-                if len(p.q) > 1 and np.ptp(p.q[:, cols], axis=0).max() == 0.0:
+                if len(p.q) > 1 and st[cols].all():
                     tcp[k0:k1] = self.robot.fk(q[k0])[ARMS.index(arm)]
                 elif moving and moving[-1][1] >= k0:
                     moving[-1][1] = k1
