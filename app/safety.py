@@ -303,14 +303,24 @@ class SafetyMonitor:
         return None
 
 
+def body_offset_beyond_tolerance(planned: Any, now: Any, cfg: SafetyConfig) -> tuple[float, float] | None:
+    """(metres, degrees) by which the body frame ``now`` differs from ``planned`` if that is beyond
+    ``body_move_tolerance_mm`` or ``body_turn_tolerance_deg`` (a non-finite frame always is), else None."""
+    dist_m, angle_deg = planned.difference(now)
+    if dist_m * 1000.0 <= cfg.body_move_tolerance_mm and angle_deg <= cfg.body_turn_tolerance_deg:
+        return None
+    return dist_m, angle_deg
+
+
 def body_moved(planned: Any, now: Any, cfg: SafetyConfig) -> str | None:
     """A reason if the body frame ``now`` differs from ``planned`` beyond the tolerance, else None."""
-    dist_m, angle_deg = planned.difference(now)
+    offset = body_offset_beyond_tolerance(planned, now, cfg)
+    if offset is None:
+        return None
+    dist_m, angle_deg = offset
     if not math.isfinite(dist_m) or not math.isfinite(angle_deg):
         return "the body frame of the new scan is not finite"
-    if dist_m * 1000.0 > cfg.body_move_tolerance_mm or angle_deg > cfg.body_turn_tolerance_deg:
-        return (
-            f"the person moved {dist_m * 1000:.1f} mm / {angle_deg:.1f} deg since the plan "
-            f"(tolerance {cfg.body_move_tolerance_mm:g} mm / {cfg.body_turn_tolerance_deg:g} deg); plan again"
-        )
-    return None
+    return (
+        f"the person moved {dist_m * 1000:.1f} mm / {angle_deg:.1f} deg since the plan "
+        f"(tolerance {cfg.body_move_tolerance_mm:g} mm / {cfg.body_turn_tolerance_deg:g} deg); plan again"
+    )

@@ -444,15 +444,16 @@ class TeachService:
         """A joint replay moves the tool where it moved at teach time: refuse it unless the person
         lies where they lay then (the body frames compared in the robot base frame, within the
         daemon's body-move tolerances). Returns the fresh scan the program is checked against."""
-        from app.safety import safety_config
+        from app.safety import body_offset_beyond_tolerance
 
         old_bf, old_c2b = rec.body_frame, rec.camera_to_base
         if old_bf is None or old_c2b is None:
             return None, ["taught without a scan: whether the person lies where they were taught is not checked"]
         new = self.d.take_scan()
-        safety = getattr(self.d, "safety", None) or safety_config(self.d.cfg)
-        dist_m, angle_deg = _in_base(old_bf, old_c2b).difference(_in_base(new.body_frame, self.d.robot.camera_to_base))
-        if not (dist_m * 1000.0 <= safety.body_move_tolerance_mm and angle_deg <= safety.body_turn_tolerance_deg):
+        safety = self.d.safety
+        offset = body_offset_beyond_tolerance(_in_base(old_bf, old_c2b), _in_base(new.body_frame, self.d.robot.camera_to_base), safety)
+        if offset is not None:
+            dist_m, angle_deg = offset
             raise AppError(
                 f"recording '{rec.name}': the person lies {dist_m * 1000:.1f} mm / {angle_deg:.1f} deg from where it was "
                 f"taught (tolerance {safety.body_move_tolerance_mm:g} mm / {safety.body_turn_tolerance_deg:g} deg); "

@@ -20,6 +20,7 @@ import config
 from app import AppError
 from app import recording_format as rf
 from app.recordings import load_recording
+from app.safety import safety_config
 from app.teach_service import TeachService, robot_identity
 from test_recorder_support import free_port, peer_session
 
@@ -64,6 +65,7 @@ class FakeDaemon:
 
     def __init__(self, cfg, session, robot, scan_record, *, fail_enter=False):
         self.cfg = cfg
+        self.safety = safety_config(cfg)
         self.session = session
         self.robot = robot
         self.config = types.SimpleNamespace(teach_batch_ms=10.0)
