@@ -533,7 +533,7 @@ class TeachService:
 def _in_base(body_frame: Any, camera_to_base: np.ndarray) -> Any:
     """The body frame with the robot base in place of the camera: p_body = R' p_base + T'."""
     from planning.plan import BodyFrame
+    from planning.teach_mapping import body_from_base
 
-    c2b = np.asarray(camera_to_base, dtype=np.float64)
-    r = body_frame.rotation @ c2b[:3, :3].T
-    return BodyFrame(rotation=r, translation=body_frame.translation - r @ c2b[:3, 3])
+    t = body_from_base(camera_to_base, body_frame)
+    return BodyFrame(rotation=t[:3, :3], translation=t[:3, 3])
