@@ -49,6 +49,7 @@ import config
 from planning import PlanningError
 from planning.ik import IKError, IKSettings, solve_batch, solve_continuous, solve_path
 from planning.kinematics import rotation_angle
+from planning.path_sampling import sample_joint_path
 from planning.plan import Plan
 from planning.robot import ARM_COLUMNS, ARMS, RobotModel
 from planning.timing import DT_S, Sampled, path_profile, point_to_point
@@ -333,57 +334,19 @@ def _cruise_speed(spline: JointSpline, v_path: float, lim: _Limits) -> float:
     return v
 
 
-# samples per pass in _joint_motion: a dozen [2048, m] temporaries stay in the CPU cache,
-# about twice as fast as passes over whole phases
-_MOTION_CHUNK = 2048
+def _joint_motion(spline: JointSpline, prof: Sampled, store: bool = True):
+    """The spline's joints along the profile (planning.path_sampling, one compiled pass):
+    (q, qd, qdd [n, 13], or None without ``store``), and the peaks [2, 3, m] of |qd|, |qdd|
+    and the jerk |q''' s'^3 + 3 q'' s' s'' + q' s'''| per moving joint, [0] where the path
+    accelerates or brakes, [1] at cruise speed, with the number of cruise samples."""
+    return sample_joint_path(spline.x, spline.c, spline.moving, spline.const, prof.p[:, 0], prof.v[:, 0], prof.a[:, 0],
+                             prof.j[:, 0], store)
 
 
-def _joint_motion(spline: JointSpline, prof: Sampled):
-    """q, qd, qdd, the jerk of q(s(t)) [n, m] at the profile's samples, and the peaks
-    max |qd|, max |qdd|, max |jerk| per joint [3, m] (taken while each chunk is in the cache), for the spline's
-    moving joints: qd = q' s', qdd = q'' s'^2 + q' s'', jerk = q''' s'^3 + 3 q'' s' s'' + q' s'''."""
-    n, m = prof.n, len(spline.moving)
-    out = [np.empty((n, m)) for _ in range(4)]
-    peaks = np.zeros((3, m))
-    for a in range(0, n, _MOTION_CHUNK):
-        b = min(n, a + _MOTION_CHUNK)
-        sd, sdd, sddd = prof.v[a:b, 0], prof.a[a:b, 0], prof.j[a:b, 0]
-        # the path's derivatives as [k, m] columns: same-shape products are much faster in numpy
-        # than broadcasting a [k, 1] column over a few joints
-        sd_, sd2, sd3 = (np.repeat(x[:, None], m, axis=1) for x in (sd, sd * sd, sd**3))
-        sdd_, sdsdd3, sddd_ = (np.repeat(x[:, None], m, axis=1) for x in (sdd, 3.0 * sd * sdd, sddd))
-        q, q1, q2, q3 = spline.derivatives(prof.p[a:b, 0])
-        out[0][a:b] = q
-        np.multiply(q1, sd_, out=out[1][a:b])
-        qdd = out[2][a:b]
-        np.multiply(q2, sd2, out=qdd)
-        sdd_ *= q1
-        qdd += sdd_
-        qj = out[3][a:b]
-        np.multiply(q3, sd3, out=qj)
-        sdsdd3 *= q2
-        qj += sdsdd3
-        sddd_ *= q1
-        qj += sddd_
-        for row, values in enumerate((out[1][a:b], qdd, qj)):
-            np.maximum(peaks[row], _abs_max(values), out=peaks[row])
-    return (*out, peaks)
-
-
-def _abs_max(values: np.ndarray) -> np.ndarray:
-    """max |values| per column [m] (0 for no rows)."""
-    if not len(values):
-        return np.zeros(values.shape[1])
-    hi, lo = column_extrema(values)
-    return np.maximum(hi, -lo)
-
-
-def _time_scale(qd, qdd, qj, lim: _Limits, moving: np.ndarray, peaks: np.ndarray | None = None) -> float:
-    """How much slower (k >= 1) the motion must run so that every joint keeps its limits:
-    time scaled by k divides velocity by k, acceleration by k^2, jerk by k^3. ``peaks``:
-    the max |qd|, |qdd|, |jerk| per joint when already known (from :func:`_joint_motion`)."""
-    if peaks is None:
-        peaks = (_abs_max(qd), _abs_max(qdd), _abs_max(qj))
+def _time_scale(peaks: np.ndarray, lim: _Limits, moving: np.ndarray) -> float:
+    """How much slower (k >= 1) the motion must run so that every joint keeps its limits,
+    from the peaks [3, m] of |qd|, |qdd| and |jerk| per moving joint: time scaled by k
+    divides velocity by k, acceleration by k^2, jerk by k^3."""
     rv = float(np.max(peaks[0] / lim.vel[moving], initial=0.0))
     ra = float(np.max(peaks[1] / (_SAMPLE_MARGIN * lim.acc[moving]), initial=0.0))
     rj = float(np.max(peaks[2] / (_SAMPLE_MARGIN * lim.jerk[moving]), initial=0.0))
@@ -456,24 +419,23 @@ def _time_path(spline: JointSpline, length: float, speed: tuple[float, float, fl
     for attempt in range(14):
         step = 1 if attempt >= 10 else 4
         prof = path_profile(length, v, a, j, where, step)
-        q, qd, qdd, qj, peaks = _joint_motion(spline, prof)
-        k_all = _time_scale(qd, qdd, qj, lim, moving, peaks)
+        rows, peaks, cruise = _joint_motion(spline, prof, store=step == 1)
+        k_all = _time_scale(peaks.max(axis=0), lim, moving)
         if k_all <= 1.0 and step > 1:
             step = 1
             prof = path_profile(length, v, a, j, where)
-            q, qd, qdd, qj, peaks = _joint_motion(spline, prof)
-            k_all = _time_scale(qd, qdd, qj, lim, moving, peaks)
+            rows, peaks, cruise = _joint_motion(spline, prof)
+            k_all = _time_scale(peaks.max(axis=0), lim, moving)
         if k_all <= 1.0:
-            return prof, spline.full(q, False), spline.full(qd, True), spline.full(qdd, True)
-        ramp = (np.abs(prof.a[:, 0]) > 1e-12) | (np.abs(prof.j[:, 0]) > 1e-12)
-        k_cruise = _time_scale(qd[~ramp], qdd[~ramp], qj[~ramp], lim, moving) if np.any(~ramp) else 1.0
+            return (prof, *rows)
+        k_cruise = _time_scale(peaks[1], lim, moving) if cruise else 1.0
         if attempt >= 8:
             k = k_all * 1.001
             v, a, j = v / k, a / k**2, j / k**3
         elif k_cruise > 1.0:
             v /= k_cruise * 1.001
         else:
-            k = _time_scale(qd[ramp], qdd[ramp], qj[ramp], lim, moving) * 1.001
+            k = _time_scale(peaks[0], lim, moving) * 1.001
             # each correction of the ramps leaves a fraction of the previous one (the fast end
             # of a ramp does not scale with a and j): jump to the end of that geometric tail
             # (Aitken) instead of creeping up on it; the samples still decide
@@ -1115,7 +1077,7 @@ def _replay_phase(robot: RobotModel, lim: _Limits, q_path: np.ndarray, t_path: n
     if not (r_acc > 0 and r_jerk > 0):
         raise PlanningError(f"{where}: the taught motion leaves no acceleration margin to start and stop it; play it slower")
     prof = path_profile(t_end, 1.0, r_acc, r_jerk, where)
-    q, qd, qdd, _, _ = _joint_motion(JointSpline.from_ppoly(spline), prof)
+    (q, qd, qdd), _, _ = _joint_motion(JointSpline.from_ppoly(spline), prof)
     # the spline's own ends are the taught ends up to the fit; land on them exactly
     q[0], q[-1] = spline(0.0), spline(t_end)
     code = 2 if len(arms) == 2 else ARM_CODE[arms[0]] if arms else -1

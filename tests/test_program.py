@@ -611,6 +611,47 @@ def test_joint_spline_equals_scipys_cubic_spline():
         np.testing.assert_allclose(got, bs(t, nu), atol=1e-9)
 
 
+def _joint_motion_reference(spline, prof):
+    """The chain rule in plain numpy: q, qd, qdd, jerk [n, m] of the spline's moving joints."""
+    q, q1, q2, q3 = spline.derivatives(prof.p[:, 0])
+    sd, sdd, sddd = prof.v[:, :1], prof.a[:, :1], prof.j[:, :1]
+    return q, q1 * sd, q2 * (sd * sd) + sdd * q1, q3 * sd**3 + (3.0 * sd * sdd) * q2 + sddd * q1
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_path_sampling_equals_the_chain_rule_to_the_bit(seed):
+    """planning.path_sampling against the plain chain rule: the same rows, bit for bit, and
+    the peaks of |qd|, |qdd|, |jerk| split exactly into the ramps and the cruise."""
+    from planning.path_sampling import RAMP_EPS
+    from planning.program import JointSpline, _joint_motion
+    from planning.timing import path_profile
+
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(2, 40))
+    length = float(rng.uniform(0.01, 0.5))
+    sig = np.linspace(0.0, length, k)
+    knots = np.cumsum(rng.normal(0, 0.05, (k, 13)), axis=0)
+    knots[:, rng.choice(13, size=int(rng.integers(0, 13)), replace=False)] = 0.3  # joints that stand still
+    spline = JointSpline.through(sig, knots)
+    prof = path_profile(length, float(rng.uniform(0.02, 0.2)), float(rng.uniform(0.1, 1.0)), float(rng.uniform(1, 10)),
+                        "test", step=int(rng.choice([1, 4])))
+    (q, qd, qdd), peaks, cruise = _joint_motion(spline, prof)
+    ref = _joint_motion_reference(spline, prof)
+    m = spline.moving
+    still = np.setdiff1d(np.arange(13), m)
+    for got, want in zip((q, qd, qdd), ref):
+        assert np.array_equal(got[:, m], want)
+    assert np.all(q[:, still] == 0.3) and not qd[:, still].any() and not qdd[:, still].any()
+    ramp = (np.abs(prof.a[:, 0]) > RAMP_EPS) | (np.abs(prof.j[:, 0]) > RAMP_EPS)
+    assert cruise == np.count_nonzero(~ramp)
+    for group, rows in ((0, ramp), (1, ~ramp)):
+        for kind, values in enumerate(ref[1:]):
+            want = np.abs(values[rows]).max(axis=0) if rows.any() else np.zeros(len(m))
+            assert np.array_equal(peaks[group, kind], want)
+    none, _, _ = _joint_motion(spline, prof, store=False)
+    assert none is None
+
+
 def test_planning_time_per_stage_comes_with_the_program(programs):
     _, traj = programs["default"]
     ms = traj.planning_ms
