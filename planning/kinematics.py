@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 
@@ -168,14 +169,76 @@ class ChainFK:
         self.steps = [(_const_rotation(c_rot), _sparse(c_trans), kind, col) for c_rot, c_trans, kind, col in rest]
         self.tip_rot = _const_rotation(prev_b.T @ tip[:3, :3])
         self.tip_trans = _sparse(prev_b.T @ tip[:3, 3])
+        self._compile()
+
+    def _compile(self) -> None:
+        """:meth:`_chunk` as a straight-line program for :func:`_fk_run`: the signed
+        permutations are resolved here (which slot holds which column, with which sign), so
+        the compiled loop only does the arithmetic numpy does, in the same order."""
+        slot, sign = [0, 1, 2], [1.0, 1.0, 1.0]  # logical column j is sign[j] * slot slot[j]
+        ops, coef = [], []
+        self._rev_cols = [] if self.first_revolute is None else [self.first_revolute]
+
+        def translate(c_trans):
+            for j, value in c_trans:
+                ops.append((_OP_TRANSLATE, slot[j], 0, 0))
+                coef.append([sign[j] * value] + [0.0] * 8)
+
+        def right_factor(c):
+            nonlocal slot, sign
+            if c is None:
+                return
+            if isinstance(c, tuple):
+                _, perm, perm_signs = c
+                slot, sign = [slot[p] for p in perm], [sign[p] * perm_signs[k] for k, p in enumerate(perm)]
+                return
+            ops.append((_OP_MIX, slot[0], slot[1], slot[2]))
+            coef.append([sign[i] * c[i, k] for k in range(3) for i in range(3)])
+            slot, sign = [0, 1, 2], [1.0, 1.0, 1.0]
+
+        for c_rot, c_trans, kind, col in self.steps:
+            translate(c_trans)
+            right_factor(c_rot)
+            if kind == "R":
+                ops.append((_OP_ROTATE, slot[0], slot[1], 1 if sign[0] == sign[1] else 0))
+                coef.append([0.0] * 9)
+                self._rev_cols.append(col)
+            else:
+                ops.append((_OP_SHIFT, slot[2], col, 1 if sign[2] > 0 else 0))
+                coef.append([0.0] * 9)
+        translate(self.tip_trans)
+        right_factor(self.tip_rot)
+        self._ops = np.array(ops, np.int64).reshape(-1, 4)
+        self._coef = np.array(coef, float).reshape(-1, 9)
+        self._final = (np.array(slot, np.int64), np.array(sign, float))
+        self._prefix_q = np.array([col for col, _ in self.prefix_prismatic], np.int64)
+        self._prefix_v = np.array([v for _, v in self.prefix_prismatic], float).reshape(-1, 3)
+        self._rev_cols = np.array(self._rev_cols, np.int64)
 
     def __call__(self, q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Poses [n, 4, 4] of configurations q [n, columns] (into ``out`` if given)."""
-        q = np.atleast_2d(q)
+        """Poses [n, 4, 4] of configurations q [n, columns] (into ``out`` if given): the
+        compiled loop (:func:`_fk_run`), the tangents of the half angles from numpy in
+        cache-sized chunks."""
+        q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
         n = len(q)
         if out is None:
             out = np.empty((n, 4, 4))
+        direct = out.flags.c_contiguous
         for k in range(0, n, _CHUNK):
+            qk = q[k:k + _CHUNK]
+            tangents = np.tan(0.5 * qk[:, self._rev_cols])
+            dest = out[k:k + _CHUNK] if direct else np.empty((len(qk), 4, 4))
+            _fk_run(qk, tangents, self._ops, self._coef, -1 if self.first_revolute is None else 0, self.prefix_pos,
+                    self._prefix_q, self._prefix_v, self.prefix_rot, self._final[0], self._final[1], dest)
+            if not direct:
+                out[k:k + _CHUNK] = dest
+        return out
+
+    def reference(self, q: np.ndarray) -> np.ndarray:
+        """The same poses by numpy passes over the samples (the compiled loop's reference)."""
+        q = np.atleast_2d(q)
+        out = np.empty((len(q), 4, 4))
+        for k in range(0, len(q), _CHUNK):
             self._chunk(q[k:k + _CHUNK], out[k:k + _CHUNK])
         return out
 
@@ -274,6 +337,110 @@ def _basis_with_z(axis: np.ndarray) -> np.ndarray:
     x = np.cross([0.0, 0.0, 1.0], z)
     x /= np.linalg.norm(x)
     return np.column_stack([x, np.cross(z, x), z])
+
+
+# ---------------------------------------------------------------- the compiled evaluation
+
+# opcodes of ChainFK's straight-line program (see ChainFK._compile)
+_OP_TRANSLATE, _OP_ROTATE, _OP_SHIFT, _OP_MIX = 0, 1, 2, 3
+
+
+@numba.njit(cache=True, nogil=True)
+def _fk_run(q, tangents, ops, coef, first, prefix_pos, prefix_q, prefix_v, rc, final_slot, final_sign,
+            out):  # pragma: no cover - compiled
+    """The numpy evaluation of ChainFK._chunk, operation for operation, one sample at a time
+    (the rotation's three signed columns in three slots of ``cols``). ``tangents`` [n, r]:
+    tan(q/2) of the revolute joints in op order (numpy's vectorised tan, as cos_sin uses)."""
+    n = q.shape[0]
+    cols = np.empty((3, 3))
+    new = np.empty((3, 3))
+    pos = np.empty(3)
+    for k in range(n):
+        for a in range(3):
+            pos[a] = prefix_pos[a]
+        for p in range(prefix_q.shape[0]):
+            x = q[k, prefix_q[p]]
+            for a in range(3):
+                pos[a] += prefix_v[p, a] * x
+        r = 0
+        if first >= 0:
+            t = tangents[k, 0]
+            w = t * t + 1.0
+            w = 2.0 / w
+            s = t * w
+            c = w - 1.0
+            for a in range(3):
+                cols[0, a] = rc[a, 0] * c + rc[a, 1] * s
+                cols[1, a] = rc[a, 1] * c - rc[a, 0] * s
+                cols[2, a] = rc[a, 2]
+            r = 1
+        else:
+            for j in range(3):
+                for a in range(3):
+                    cols[j, a] = rc[a, j]
+        for o in range(ops.shape[0]):
+            op = ops[o, 0]
+            if op == 0:  # pos += column * coefficient
+                sl = ops[o, 1]
+                f = coef[o, 0]
+                for a in range(3):
+                    pos[a] += cols[sl, a] * f
+            elif op == 1:  # rotation about z of the two first columns
+                sa = ops[o, 1]
+                sb = ops[o, 2]
+                t = tangents[k, r]
+                r += 1
+                w = t * t + 1.0
+                w = 2.0 / w
+                s = t * w
+                c = w - 1.0
+                for a in range(3):
+                    c0 = cols[sa, a]
+                    c1 = cols[sb, a]
+                    x = c0 * c
+                    y = c1 * c
+                    c0 = c0 * s
+                    c1 = c1 * s
+                    if ops[o, 3] == 1:
+                        x += c1
+                        y -= c0
+                    else:
+                        x -= c1
+                        y += c0
+                    cols[sa, a] = x
+                    cols[sb, a] = y
+            elif op == 2:  # pos += third column * (+-q): a prismatic joint
+                sl = ops[o, 1]
+                x = q[k, ops[o, 2]]
+                if ops[o, 3] != 1:
+                    x = -x
+                for a in range(3):
+                    pos[a] += cols[sl, a] * x
+            else:  # a general constant right factor: three new columns into slots 0, 1, 2
+                s0 = ops[o, 1]
+                s1 = ops[o, 2]
+                s2 = ops[o, 3]
+                for j in range(3):
+                    f0 = coef[o, 3 * j]
+                    f1 = coef[o, 3 * j + 1]
+                    f2 = coef[o, 3 * j + 2]
+                    for a in range(3):
+                        acc = cols[s0, a] * f0
+                        acc += cols[s1, a] * f1
+                        acc += cols[s2, a] * f2
+                        new[j, a] = acc
+                for j in range(3):
+                    for a in range(3):
+                        cols[j, a] = new[j, a]
+        for j in range(3):
+            sl = final_slot[j]
+            f = final_sign[j]
+            for a in range(3):
+                out[k, a, j] = cols[sl, a] * f
+        for a in range(3):
+            out[k, a, 3] = pos[a]
+            out[k, 3, a] = 0.0
+        out[k, 3, 3] = 1.0
 
 
 def rotvec_log_batch(rot: np.ndarray) -> np.ndarray:
