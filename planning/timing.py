@@ -14,9 +14,9 @@ never set (the free build sends such problems to a cloud API). Ruckig ignores po
 limits in this build: the callers check positions themselves. Ruckig raises RuckigError; it
 becomes a PlanningError naming the phase.
 
-Sampling evaluates Ruckig's own jerk-constant segments (``Trajectory.profiles``) in numpy;
-a profile with a brake or acceleration pre-phase (never the case rest to rest) falls back to
-``Trajectory.at_time``.
+Sampling evaluates Ruckig's own jerk-constant segments (``Trajectory.profiles``) in one
+compiled pass over the samples (numba, :func:`_eval_segments`); a profile with a brake or
+acceleration pre-phase (never the case rest to rest) falls back to ``Trajectory.at_time``.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numba
 import numpy as np
 
 from planning import PlanningError
@@ -100,7 +101,7 @@ def sample_trajectory(traj, dofs: int, step: int = 1) -> Sampled:
         j = np.zeros((n, dofs))
         j[:-1] = np.diff(a, axis=0) / DT_S
         return Sampled(p[::step], v[::step], a[::step], j[::step])
-    # all DOFs at once from flat tables: segment durations [dofs, 7], boundary states [dofs, 8]
+    # flat tables: segment durations [dofs, 7], boundary states [dofs, 8]
     durations = np.array([profiles[d].t for d in range(dofs)], float)
     segs = durations.shape[1]
     jerks = np.zeros((dofs, segs + 1))  # an 8th "segment": the final state, held
@@ -109,23 +110,41 @@ def sample_trajectory(traj, dofs: int, step: int = 1) -> Sampled:
     v0 = np.array([profiles[d].v for d in range(dofs)], float)
     p0 = np.array([profiles[d].p for d in range(dofs)], float)
     starts = np.concatenate([np.zeros((dofs, 1)), np.cumsum(durations, axis=1)], axis=1)
-    # the samples of each segment are consecutive: segment s of DOF d starts at the first
-    # sample with t >= starts[d, s]; the segment index of every sample is then one repeat
-    first = np.searchsorted(t, starts, side="left")
-    first[:, 0] = 0
-    counts = np.diff(np.concatenate([first, np.full((dofs, 1), len(t))], axis=1), axis=1)
-    k = np.repeat(np.arange(dofs * (segs + 1)), counts.ravel()).reshape(dofs, len(t))
-    held = starts.copy()
-    held[:, segs] = np.inf  # after the end: tau = 0 on the final state (rounding at the end)
-    tau = t[None, :] - held.take(k)
-    np.maximum(tau, 0.0, out=tau)
-    jk, ak, vk, pk = jerks.take(k), a0.take(k), v0.take(k), p0.take(k)
-    pos = pk + tau * (vk + tau * (ak / 2.0 + tau * jk / 6.0))
-    vel = vk + tau * (ak + tau * jk / 2.0)
-    acc = ak + tau * jk
-    # computed as [dofs, n] (contiguous rows per DOF), returned as [n, dofs]
-    return Sampled(np.ascontiguousarray(pos.T), np.ascontiguousarray(vel.T), np.ascontiguousarray(acc.T),
-                   np.ascontiguousarray(jk.T))
+    m = len(t)
+    p, v, a, j = (np.empty((m, dofs)) for _ in range(4))
+    _eval_segments(t, starts, jerks, a0, v0, p0, p, v, a, j)
+    return Sampled(p, v, a, j)
+
+
+@numba.njit(cache=True, nogil=True)
+def _eval_segments(t, starts, jerks, a0, v0, p0, p, v, a, j):  # pragma: no cover - compiled
+    """p, v, a, j [m, dofs] at the times ``t`` (increasing) from jerk-constant segments.
+
+    Segment s of DOF d starts at ``starts[d, s]`` in state (p0, v0, a0)[d, s] with jerk
+    ``jerks[d, s]``; the last one (index segs) is the final state, held. A sample belongs to
+    the last segment that starts at or before it (numpy's searchsorted side="left" on t, so a
+    zero-length segment holds no sample). Same arithmetic as the numpy evaluation it replaced,
+    so the same values to the bit (tests/test_timing.py compares the two)."""
+    m = t.shape[0]
+    dofs = starts.shape[0]
+    segs = starts.shape[1] - 1
+    seg = np.zeros(dofs, np.int64)  # each DOF's segment: a pointer that walks with t
+    for i in range(m):
+        ti = t[i]
+        for d in range(dofs):
+            s = seg[d]
+            while s < segs and ti >= starts[d, s + 1]:
+                s += 1
+            seg[d] = s
+            # after the end: tau = 0 on the final state (rounding at the end)
+            tau = max(ti - starts[d, s], 0.0) if s < segs else 0.0
+            jk = jerks[d, s]
+            ak = a0[d, s]
+            vk = v0[d, s]
+            p[i, d] = p0[d, s] + tau * (vk + tau * (ak / 2.0 + tau * jk / 6.0))
+            v[i, d] = vk + tau * (ak + tau * jk / 2.0)
+            a[i, d] = ak + tau * jk
+            j[i, d] = jk
 
 
 def point_to_point(q_from: np.ndarray, q_to: np.ndarray, vmax: np.ndarray, amax: np.ndarray, jmax: np.ndarray,

@@ -78,6 +78,52 @@ def test_vectorised_sampling_equals_ruckigs_own():
     assert set(np.unique(np.round(np.abs(s.j), 9))) <= {0.0} | set(np.round(np.abs(s.j).max(axis=0), 9)) | {9.0}
 
 
+
+def numpy_sample_trajectory(traj, dofs: int, step: int = 1):
+    """The numpy evaluation that planning.timing._eval_segments replaced (the reference)."""
+    n = int(round(traj.duration / DT_S)) + 1
+    t = np.arange(0, n, step) * DT_S
+    profiles = traj.profiles[0]
+    durations = np.array([profiles[d].t for d in range(dofs)], float)
+    segs = durations.shape[1]
+    jerks = np.zeros((dofs, segs + 1))
+    jerks[:, :segs] = [profiles[d].j for d in range(dofs)]
+    a0 = np.array([profiles[d].a for d in range(dofs)], float)
+    v0 = np.array([profiles[d].v for d in range(dofs)], float)
+    p0 = np.array([profiles[d].p for d in range(dofs)], float)
+    starts = np.concatenate([np.zeros((dofs, 1)), np.cumsum(durations, axis=1)], axis=1)
+    first = np.searchsorted(t, starts, side="left")
+    first[:, 0] = 0
+    counts = np.diff(np.concatenate([first, np.full((dofs, 1), len(t))], axis=1), axis=1)
+    k = np.repeat(np.arange(dofs * (segs + 1)), counts.ravel()).reshape(dofs, len(t))
+    held = starts.copy()
+    held[:, segs] = np.inf
+    tau = t[None, :] - held.take(k)
+    np.maximum(tau, 0.0, out=tau)
+    jk, ak, vk, pk = jerks.take(k), a0.take(k), v0.take(k), p0.take(k)
+    pos = pk + tau * (vk + tau * (ak / 2.0 + tau * jk / 6.0))
+    vel = vk + tau * (ak + tau * jk / 2.0)
+    acc = ak + tau * jk
+    return pos.T, vel.T, acc.T, jk.T
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_compiled_sampling_equals_the_numpy_evaluation_to_the_bit(seed):
+    rng = np.random.default_rng(100 + seed)
+    dofs = int(rng.choice([1, 2, 5, 13]))
+    cur = rng.uniform(-2, 2, dofs)
+    tgt = cur + rng.uniform(-1.5, 1.5, dofs) * (rng.random(dofs) < 0.8)  # some DOFs stay put
+    if not np.any(tgt != cur):
+        tgt[0] += 0.3
+    vmax, amax, jmax = rng.uniform(0.05, 2, dofs), rng.uniform(0.2, 5, dofs), rng.uniform(1, 50, dofs)
+    traj = _calculate(dofs, cur, tgt, vmax, amax, jmax, "test")
+    for step in (1, 2, 4, 7):
+        got = sample_trajectory(traj, dofs, step)
+        for key, ref in zip("pvaj", numpy_sample_trajectory(traj, dofs, step)):
+            value = getattr(got, key)
+            assert value.shape == ref.shape and value.flags.c_contiguous
+            np.testing.assert_array_equal(value, ref, err_msg=f"{key}, step {step}")
+
 def test_bad_limits_are_a_planning_error():
     with pytest.raises(PlanningError, match="stroke: path speed limit must be positive"):
         path_profile(0.1, 0.0, 1.0, 1.0, "stroke")
@@ -176,7 +222,7 @@ def test_limit_checks_by_blocks_find_a_violation_at_a_block_boundary():
                     pos_min=np.full(13, -3.0), pos_max=np.full(13, 3.0), vel_max=VMAX.copy(), acc_max=AMAX.copy(),
                     jerk_max=JMAX.copy())
     assert tr.check_limits() == []
-    for k in (8190, 8191, 8192, 8193, n - 1):  # the checks work on blocks of 8192 samples
+    for k in (8190, 8191, 8192, 8193, n - 1):  # the block edges of the numpy checks before, the end
         tr.q[k:, 5] += 1e-6  # a 1 um step: only the jerk by finite differences sees it
         problems = tr.check_limits()
         tr.q[k:, 5] -= 1e-6
