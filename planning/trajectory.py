@@ -26,6 +26,7 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+import numba
 import numpy as np
 
 from planning import PlanningError
@@ -175,14 +176,15 @@ class Trajectory:
         """Every violated limit, one line each (empty: all hold). Velocity, acceleration and
         jerk are checked on the stored values and on finite differences of q, at every sample.
 
-        Differences are compared unscaled against the limit times dt^k (one pass less each),
-        and the extrema per joint come from :func:`column_extrema`; a mask is built only when
-        a limit is exceeded."""
+        The common case (everything holds) is one compiled pass over the samples
+        (:meth:`_within_limits`); only when it fails does the numpy pass below name each
+        violation: differences compared unscaled against the limit times dt^k, the extrema
+        per joint from :func:`column_extrema`, a mask built only where a limit is exceeded."""
         out: list[str] = []
         names = [str(x) for x in self.joint_names]
         q, qd, qdd = self.q, self.qd, self.qdd
-        # the common case in one go: the block checks also fail on a NaN or infinity in q, qd
-        # or qdd, so only t and the tool poses need their own finite sums here
+        # the common case in one go: the compiled checks also fail on a NaN or infinity in q,
+        # qd or qdd, so only t and the tool poses need their own finite sums here
         if self._within_limits() and all(np.isfinite(getattr(self, k).sum()) for k in ("t", "tcp_left", "tcp_right")):
             return out
         for key in ("t", "q", "qd", "qdd", "tcp_left", "tcp_right"):
@@ -227,36 +229,29 @@ class Trajectory:
         report(np.diff(d2, axis=0), self.jerk_max, "jerk (finite difference)", offset=1, scale=1.0 / DT_S**3)
         return out
 
-    def _within_limits(self, rows: int = 8192) -> bool:
-        """True if every check of :meth:`check_limits` passes: the same comparisons, run on
-        blocks of ``rows`` samples (plus the 3 after them that the differences need), so
-        that each pass works in the CPU cache. False also for a NaN or an infinity in q, qd or
-        qdd (a comparison with NaN is false, and every bound is finite)."""
+    def _bounds(self) -> tuple[np.ndarray, ...]:
+        """(lo_pos, hi_pos, vel, acc, jerk): the limits with LIMIT_TOLERANCE, as the fast check
+        compares them (|velocity| <= vel and so on)."""
         tol = {k: LIMIT_TOLERANCE * np.maximum(np.abs(getattr(self, k)), 1.0) for k in ("vel_max", "acc_max", "jerk_max")}
         lo_pos = self.pos_min - LIMIT_TOLERANCE * np.maximum(np.abs(self.pos_min), 1.0)
         hi_pos = self.pos_max + LIMIT_TOLERANCE * np.maximum(np.abs(self.pos_max), 1.0)
-        vel = self.vel_max + tol["vel_max"]
-        acc = self.acc_max + tol["acc_max"]
-        jerk = self.jerk_max + tol["jerk_max"]
-        n = len(self.q)
-        # (values, bound on |values|) per block; differences unscaled against bound * dt^k
-        for a in range(0, n, rows):
-            b = min(n, a + rows)
-            q = self.q[a:b + 3]
-            d1 = np.diff(q, axis=0)
-            d2 = np.diff(d1, axis=0)
-            d3 = np.diff(d2, axis=0)
-            hi, lo = column_extrema(self.q[a:b])
-            if not (np.all(hi <= hi_pos) and np.all(lo >= lo_pos)):
-                return False
-            for values, bound in ((self.qd[a:b], vel), (self.qdd[a:b], acc), (d1[:b - a], vel * DT_S),
-                                  (np.diff(self.qdd[a:b + 1], axis=0), jerk * DT_S),
-                                  (d2[:b - a], acc * DT_S**2), (d3[:b - a], jerk * DT_S**3)):
-                if len(values):
-                    hi, lo = column_extrema(values)
-                    if not (np.all(hi <= bound) and np.all(lo >= -bound)):
-                        return False
-        return True
+        return lo_pos, hi_pos, self.vel_max + tol["vel_max"], self.acc_max + tol["acc_max"], self.jerk_max + tol["jerk_max"]
+
+    def _within_limits(self) -> bool:
+        """True if every check of :meth:`check_limits` passes: the same comparisons against the
+        same bounds, in one compiled pass over the samples (:func:`_limits_hold`). False also
+        for a NaN or an infinity in q, qd or qdd (a comparison with NaN is false, and every
+        bound is finite), and for arrays of the wrong shapes (the pass in check_limits then
+        fails on them as before)."""
+        lo_pos, hi_pos, vel, acc, jerk = self._bounds()
+        # differences unscaled against bound * dt^k
+        bounds = [np.asarray(b, np.float64) for b in (lo_pos, hi_pos, vel, acc, vel * DT_S, jerk * DT_S,
+                                                         acc * DT_S**2, jerk * DT_S**3)]
+        arrays = [np.asarray(a) for a in (self.q, self.qd, self.qdd)]
+        if (arrays[0].ndim != 2 or any(a.shape != arrays[0].shape or a.dtype != np.float64 for a in arrays)
+                or any(b.shape != (arrays[0].shape[1],) for b in bounds)):
+            return False
+        return _limits_hold(*arrays, *bounds)
 
     def stroke_name(self, index: int) -> str:
         if self.stroke_names is not None and 0 <= index < len(self.stroke_names):
@@ -273,6 +268,50 @@ class Trajectory:
         if self.planning_ms:
             out["planning_stages_ms"] = dict(self.planning_ms)
         return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _limits_hold(q, qd, qdd, lo_pos, hi_pos, vel, acc, vel_dt, jerk_dt, acc_dt2, jerk_dt3):  # pragma: no cover - compiled
+    """The limit checks of Trajectory.check_limits on q, qd, qdd [n, m], row by row: q within
+    [lo_pos, hi_pos]; |qd| <= vel, |qdd| <= acc; the differences of q (1st, 2nd, 3rd: as
+    numpy's diff, each one from the previous one) against vel_dt, acc_dt2, jerk_dt3 and the
+    1st difference of qdd against jerk_dt. ``abs(x) <= b`` is ``-b <= x <= b``, and false for
+    a NaN. The last rows get the differences that exist."""
+    n, m = q.shape
+    if m == 0:
+        return True
+    ok = np.ones(m, np.uint8)  # per joint: every check so far holds (a flag per lane vectorises)
+    full = max(n - 3, 0)
+    for i in range(full):  # the rows i .. i+3 are there: every check
+        for k in range(m):
+            x = q[i, k]
+            c = (x <= hi_pos[k]) & (x >= lo_pos[k])
+            c &= abs(qd[i, k]) <= vel[k]
+            c &= abs(qdd[i, k]) <= acc[k]
+            c &= abs(qdd[i + 1, k] - qdd[i, k]) <= jerk_dt[k]
+            d1 = q[i + 1, k] - q[i, k]
+            c &= abs(d1) <= vel_dt[k]
+            d1_next = q[i + 2, k] - q[i + 1, k]
+            d2 = d1_next - d1
+            c &= abs(d2) <= acc_dt2[k]
+            c &= abs(((q[i + 3, k] - q[i + 2, k]) - d1_next) - d2) <= jerk_dt3[k]
+            ok[k] &= c
+        if i % 64 == 63 and ok.min() == 0:
+            return False
+    for i in range(full, n):
+        for k in range(m):
+            x = q[i, k]
+            c = (x <= hi_pos[k]) & (x >= lo_pos[k])
+            c &= abs(qd[i, k]) <= vel[k]
+            c &= abs(qdd[i, k]) <= acc[k]
+            if i + 1 < n:
+                c &= abs(qdd[i + 1, k] - qdd[i, k]) <= jerk_dt[k]
+                d1 = q[i + 1, k] - q[i, k]
+                c &= abs(d1) <= vel_dt[k]
+                if i + 2 < n:
+                    c &= abs((q[i + 2, k] - q[i + 1, k]) - d1) <= acc_dt2[k]
+            ok[k] &= c
+    return ok.min() == 1
 
 
 def column_extrema(values: np.ndarray, block: int = 64) -> tuple[np.ndarray, np.ndarray]:
