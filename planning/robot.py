@@ -6,8 +6,9 @@ fixed for the whole system: 0 = lift (prismatic, m), 1..6 = left arm, 7..12 = ri
 URDF; acceleration and jerk limits, the massage tool's TCP on each flange, the camera pose in
 the base frame and the parked ("home") configuration come from config [robot].
 
-Pinocchio gives FK and Jacobians (the IK in planning.ik uses them); planning.kinematics
-evaluates the same chains in batches for 1 kHz sampling.
+Pinocchio gives FK and Jacobians; planning.kinematics evaluates the same chains in batches
+for 1 kHz sampling, and planning.ik_kernel (on :meth:`RobotModel.kernel_chain`) inside IK's
+compiled inner loop; the tests hold both to pinocchio.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 
 import config
 from config import ConfigError
-from planning.kinematics import ChainFK, transform, xyz_rpy_transform
+from planning.kinematics import ChainFK, _basis_with_z as basis_with_z, transform, xyz_rpy_transform
 
 ARMS = ("left", "right")
 ARM_COLUMNS = {"left": np.arange(1, 7), "right": np.arange(7, 13)}
@@ -109,6 +110,22 @@ def _urdf_path(name: str) -> Path:
     return path
 
 
+@dataclasses.dataclass(kw_only=True, frozen=True)
+class KernelChain:
+    """One arm's serial chain (lift first) as plain arrays: joint k's frame is its parent's
+    times (rot[k], trans[k]) times a z rotation (z shift if prismatic[k]) by q[columns[k]];
+    the TCP is the last frame times (tip_rot, tip_trans). The first ``held`` joints (the
+    lift) carry the arm but are not part of its Jacobian."""
+
+    rot: np.ndarray  # [n, 3, 3]
+    trans: np.ndarray  # [n, 3] (m)
+    prismatic: np.ndarray  # [n] bool
+    columns: np.ndarray  # [n] int64, into the 13-joint configuration
+    held: int
+    tip_rot: np.ndarray  # [3, 3]
+    tip_trans: np.ndarray  # [3] (m)
+
+
 class RobotModel:
     """A dual-arm robot: 13 joints in the system order, limits, TCPs and camera pose.
 
@@ -165,6 +182,7 @@ class RobotModel:
         if len(bad):
             raise ConfigError(f"robot: home configuration puts joint '{self.joint_names[bad[0]]}' outside its limits")
         self._chains = {arm: self._chain(arm) for arm in ARMS}
+        self._kernel_chains = {arm: self._kernel_chain(arm) for arm in ARMS}
         self._arm_v = {arm: _as_slice(self.v_index[ARM_COLUMNS[arm]]) for arm in ARMS}
         self._qbuf = np.zeros(model.nq)
         # the URDF lists the joints in the system order: q goes to pinocchio as it is
@@ -210,7 +228,8 @@ class RobotModel:
         self.q_index = np.array([model.joints[j].idx_q for j in order])
         self.v_index = np.array([model.joints[j].idx_v for j in order])
 
-    def _chain(self, arm: str) -> ChainFK:
+    def _chain_links(self, arm: str) -> tuple[list[tuple[np.ndarray, str, np.ndarray, int]], np.ndarray]:
+        """The arm's chain from the pinocchio model: (links, tip) as :class:`ChainFK` takes them."""
         links = []
         for col, j in zip([0, *ARM_COLUMNS[arm]], [self._pin_joints[0], *[self._pin_joints[c] for c in ARM_COLUMNS[arm]]]):
             joint = self.model.joints[j]
@@ -218,7 +237,28 @@ class RobotModel:
             placement = self.model.jointPlacements[j]
             links.append((transform(placement.rotation, placement.translation), kind, axis, col))
         frame = self.model.frames[self._tcp_frames[arm]]
-        return ChainFK(links, transform(frame.placement.rotation, frame.placement.translation))
+        return links, transform(frame.placement.rotation, frame.placement.translation)
+
+    def _chain(self, arm: str) -> ChainFK:
+        return ChainFK(*self._chain_links(arm))
+
+    def _kernel_chain(self, arm: str) -> KernelChain:
+        """The chain as plain arrays, each joint frame re-based so that its axis is z (as in ChainFK)."""
+        links, tip = self._chain_links(arm)
+        rot, trans = np.empty((len(links), 3, 3)), np.empty((len(links), 3))
+        prev_b = np.eye(3)
+        for k, (placement, _, axis, _) in enumerate(links):
+            b = basis_with_z(np.asarray(axis, float))
+            rot[k] = prev_b.T @ placement[:3, :3] @ b
+            trans[k] = prev_b.T @ placement[:3, 3]
+            prev_b = b
+        return KernelChain(rot=rot, trans=trans, prismatic=np.array([kind == "P" for _, kind, _, _ in links]),
+                           columns=np.array([col for *_, col in links], np.int64), held=1,
+                           tip_rot=prev_b.T @ tip[:3, :3], tip_trans=prev_b.T @ tip[:3, 3])
+
+    def kernel_chain(self, arm: str) -> KernelChain:
+        """The arm's chain (lift first) as plain arrays for compiled kernels (planning.ik_kernel)."""
+        return self._kernel_chains[arm]
 
     # ------------------------------------------------------------------ kinematics
     def _pin_q(self, q: np.ndarray) -> np.ndarray:

@@ -305,3 +305,27 @@ def test_batched_poses_and_jacobians_equal_pinocchio_one_by_one(robot):
             pose, j = robot.arm_pose_jacobian(q[k].copy(), arm)
             np.testing.assert_array_equal(poses[k], pose)
             np.testing.assert_array_equal(jac[k], j)
+
+
+@pytest.mark.parametrize("arm", ["left", "right"])
+def test_compiled_pose_and_jacobian_equal_pinocchio(robot, arm):
+    """planning.ik_kernel's FK and LOCAL_WORLD_ALIGNED Jacobian on the robot's chain arrays
+    against pinocchio's computeFrameJacobian, over the whole joint range and lift."""
+    from planning import ik_kernel
+
+    c = robot.kernel_chain(arm)
+    assert c.columns.tolist() == [0, *ARM_COLUMNS[arm]] and c.held == 1 and c.prismatic.tolist() == [True] + [False] * 6
+    rng = np.random.default_rng(10 if arm == "left" else 11)
+    for q in rng.uniform(robot.pos_min, robot.pos_max, size=(200, 13)):
+        pose, jac = ik_kernel.pose_jacobian(c.rot, c.trans, c.prismatic, c.columns, c.held, c.tip_rot, c.tip_trans, q)
+        ref_pose, ref_jac = robot.arm_pose_jacobian(q.copy(), arm)
+        np.testing.assert_allclose(pose, ref_pose, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(jac, ref_jac, rtol=0, atol=1e-12)
+    # the lift carries the arm but is not one of its Jacobian's columns: it only shifts the pose
+    q = robot.home_q.copy()
+    lifted = q.copy()
+    lifted[0] += 0.1
+    a = ik_kernel.pose_jacobian(c.rot, c.trans, c.prismatic, c.columns, c.held, c.tip_rot, c.tip_trans, q)
+    b = ik_kernel.pose_jacobian(c.rot, c.trans, c.prismatic, c.columns, c.held, c.tip_rot, c.tip_trans, lifted)
+    np.testing.assert_allclose(b[0][:3, 3] - a[0][:3, 3], [0.0, 0.0, 0.1], atol=1e-12)
+    np.testing.assert_allclose(b[1], a[1], atol=1e-12)
