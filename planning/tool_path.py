@@ -29,7 +29,11 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
 from planning import PlanningError
 from planning.kinematics import rotvec_exp, rotvec_log, rotvec_log_batch
@@ -60,7 +64,8 @@ class PosePath:
     in), or None when unknown.
     """
 
-    def __init__(self, s, positions, rotations, *, normals=None, point_index=None, height_m=None, kind=""):
+    def __init__(self, s, positions, rotations, *, normals=None, point_index=None, height_m=None, kind="",
+                 same_rotation=False):
         self.s = np.asarray(s, float)
         self.positions = np.asarray(positions, float)
         self.rotations = np.asarray(rotations, float)
@@ -69,8 +74,13 @@ class PosePath:
         self.height_m = None if height_m is None else np.asarray(height_m, float)
         self.kind = kind
         # per segment rotation vectors, for geodesic interpolation
-        rel = np.einsum("nji,njk->nik", self.rotations[:-1], self.rotations[1:])
-        self._omega = rotvec_log_batch(rel) if len(rel) else np.zeros((0, 3))
+        if same_rotation and len(self.rotations) > 1:
+            # every sample has the same rotation (a line along the normal): one segment says it all
+            rel = np.einsum("nji,njk->nik", self.rotations[:1], self.rotations[1:2])
+            self._omega = np.repeat(rotvec_log_batch(rel), len(self.rotations) - 1, axis=0)
+        else:
+            rel = np.einsum("nji,njk->nik", self.rotations[:-1], self.rotations[1:])
+            self._omega = rotvec_log_batch(rel) if len(rel) else np.zeros((0, 3))
         # per segment, for the interpolation by gathers (take: several times faster than
         # fancy indexing of rows): start, step and the tool z axis
         seg = np.diff(self.s)
@@ -117,17 +127,10 @@ class PosePath:
         return z / np.linalg.norm(z, axis=1, keepdims=True)
 
     def position_and_zaxis_at(self, s_query) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`positions_at` and :meth:`zaxis_at` with one search (the path checks)."""
-        i, u = self._locate(s_query)
-        u = u[:, None]
-        pos = self._dpos.take(i, axis=0)
-        pos *= u
-        pos += self.positions.take(i, axis=0)
-        z = self._dz.take(i, axis=0)
-        z *= u
-        z += self._z.take(i, axis=0)
-        z /= np.linalg.norm(z, axis=1, keepdims=True)
-        return pos, z
+        """:meth:`positions_at` and :meth:`zaxis_at` with one search (the path checks): one
+        compiled pass, the same arithmetic as the numpy gathers (tests: bit-identical)."""
+        q = np.ascontiguousarray(np.asarray(s_query, float).ravel())
+        return _position_and_zaxis(self.s, self._seg, self._seg_ok, self.positions, self._dpos, self._z, self._dz, q)
 
     def normals_at(self, s_query) -> np.ndarray | None:
         if self.normals is None:
@@ -244,8 +247,7 @@ def stroke_geometry(points: np.ndarray, normals: np.ndarray, s: ToolPathSettings
     descend = _normal_line(skin[0], normal_u[0], rots[0], offset, -depth, int(nearest[0]), s, "descend")
     lift_off = _normal_line(skin[-1], normal_u[-1], rots[-1], -depth, offset, int(nearest[-1]), s, "lift_off")
     # net twist about the tool axis: sum of the relative rotations' z components
-    rel = np.einsum("nji,njk->nik", rots[:-1], rots[1:])
-    twist = float(np.sum(rotvec_log_batch(rel)[:, 2]))
+    twist = float(np.sum(contact._omega[:, 2]))  # the contact path's relative rotations, as rotvec_log_batch
     return StrokeGeometry(descend, contact, lift_off, skin, max_dev, tilt_rate, twist)
 
 
@@ -256,7 +258,7 @@ def _normal_line(skin_point, normal, rot, h_from, h_to, point_index, s: ToolPath
     h = np.linspace(h_from, h_to, m)
     pos = skin_point[None] + h[:, None] * normal[None]
     return PosePath(np.abs(h - h_from), pos, np.repeat(rot[None], m, axis=0), normals=np.repeat(normal[None], m, axis=0),
-                    point_index=np.full(m, point_index), height_m=h, kind=kind)
+                    point_index=np.full(m, point_index), height_m=h, kind=kind, same_rotation=True)
 
 
 def _smooth_positions(arc, points, normals, u, tol_m, depth_tol_m):
@@ -268,13 +270,14 @@ def _smooth_positions(arc, points, normals, u, tol_m, depth_tol_m):
     ones smoothed, never beyond ``tol_m`` across the skin nor ``depth_tol_m`` along its normal
     (where depth noise lives). Bisection on the weight in log space, then a cubic spline over
     arc length through the smoothed points. Returns (positions at u, the largest distance of
-    the smoothed points from the measured ones)."""
-    from scipy.interpolate import CubicSpline
-    from scipy.linalg import lapack, solveh_banded
+    the smoothed points from the measured ones).
 
+    Each trial weight is one compiled pass (:func:`_whittaker_step`: LAPACK's banded Cholesky
+    and the four checks); a check it cannot call for sure in its own summation order goes to
+    the numpy reference (:func:`_whittaker_reference`), so every verdict is the reference's."""
     n = len(points)
     if n < 5 or (tol_m <= 0 and depth_tol_m <= 0):
-        return CubicSpline(arc, points, axis=0)(u), 0.0
+        return _spline_at(arc, points, u), 0.0
     d0 = np.full(n, 6.0)
     d0[[0, -1]] = 1.0
     d0[[1, -2]] = 5.0
@@ -286,41 +289,79 @@ def _smooth_positions(arc, points, normals, u, tol_m, depth_tol_m):
     d4 = np.diff(points, 4, axis=0)
     noise_along = 1.4826 * float(np.median(np.abs(np.sum(d4 * normals[2:-2], axis=1)))) / math.sqrt(70.0)
     noise_across = 1.4826 * float(np.median(np.abs(np.sum(d4 * side[2:-2], axis=1)))) / math.sqrt(70.0)
+    points = np.ascontiguousarray(points)
+    normals = np.ascontiguousarray(normals)
+    caps = (tol_m**2, depth_tol_m, n * noise_along**2, n * noise_across**2)
 
     def smooth(lam):
-        # (I + lam D^T D) x = p with D the second difference: a symmetric band of width 2,
-        # solved by LAPACK's banded Cholesky (what solveh_banded calls, without its checks)
-        ab = np.zeros((3, n))
-        ab[2] = 1.0 + lam * d0
-        ab[1, 1:] = lam * d1
-        ab[0, 2:] = lam
-        _, x, info = lapack.dpbsv(ab, points)
-        if info != 0:
-            x = solveh_banded(ab, points, lower=False)
-        r = x - points
-        along = np.einsum("ij,ij->i", r, normals)
-        across2 = np.einsum("ij,ij->i", r, r) - along * along  # |r - along n|^2 for unit normals
-        np.maximum(across2, 0.0, out=across2)
-        ok = (float(across2.max()) <= tol_m**2 and float(np.abs(along).max()) <= depth_tol_m
-              and float(along.dot(along)) <= n * noise_along**2
-              and float(across2.sum()) <= n * noise_across**2)
-        return x, ok, math.sqrt(float((along * along + across2).max()))
+        x, verdict = _whittaker_step(points, normals, d0, d1, lam, *caps)
+        if verdict < 0:  # too close to call (or a failed factorisation): the reference decides
+            return _whittaker_reference(points, normals, d0, d1, lam, caps)
+        return x, verdict == 1
 
     lo, hi = -6.0, 8.0  # log10 of the weight
-    best = (points, 0.0)
-    x, ok, dev = smooth(10.0 ** hi)
+    best = None
+    x, ok = smooth(10.0 ** hi)
     if ok:
-        best = (x, dev)
+        best = x
     else:
         for _ in range(14):
             mid = 0.5 * (lo + hi)
-            x, ok, dev = smooth(10.0 ** mid)
+            x, ok = smooth(10.0 ** mid)
             if ok:
-                best, lo = (x, dev), mid
+                best, lo = x, mid
             else:
                 hi = mid
-    x, dev = best
-    return CubicSpline(arc, x, axis=0)(u), dev
+    if best is None:
+        return _spline_at(arc, points, u), 0.0
+    return _spline_at(arc, best, u), _whittaker_deviation(points, normals, best)
+
+
+def _whittaker_residual(points, normals, x):
+    """(along, across^2) of the smoothed points x against the measured ones (numpy)."""
+    r = x - points
+    along = np.einsum("ij,ij->i", r, normals)
+    across2 = np.einsum("ij,ij->i", r, r) - along * along  # |r - along n|^2 for unit normals
+    np.maximum(across2, 0.0, out=across2)
+    return along, across2
+
+
+def _whittaker_deviation(points, normals, x) -> float:
+    along, across2 = _whittaker_residual(points, normals, x)
+    return math.sqrt(float((along * along + across2).max()))
+
+
+def _whittaker_reference(points, normals, d0, d1, lam, caps):
+    """One trial weight in numpy: (I + lam D^T D) x = p with D the second difference (a
+    symmetric band of width 2, LAPACK's banded Cholesky), and whether x passes the checks."""
+    from scipy.linalg import lapack, solveh_banded
+
+    n = len(points)
+    ab = np.zeros((3, n))
+    ab[2] = 1.0 + lam * d0
+    ab[1, 1:] = lam * d1
+    ab[0, 2:] = lam
+    _, x, info = lapack.dpbsv(ab, points)
+    if info != 0:
+        x = solveh_banded(ab, points, lower=False)
+    along, across2 = _whittaker_residual(points, normals, x)
+    tol2, depth_tol, cap_along, cap_across = caps
+    ok = (float(across2.max()) <= tol2 and float(np.abs(along).max()) <= depth_tol
+          and float(along.dot(along)) <= cap_along and float(across2.sum()) <= cap_across)
+    return x, ok
+
+
+def _spline_at(x, y, u):
+    """scipy's CubicSpline(x, y, axis=0) (not-a-knot) evaluated at u; for 4 knots or more one
+    compiled pass with scipy's arithmetic (tests: bit-identical), else scipy itself."""
+    if len(x) >= 4:
+        out, info = _not_a_knot_spline_at(np.ascontiguousarray(x, float), np.ascontiguousarray(y, float),
+                                          np.ascontiguousarray(u, float))
+        if info == 0:
+            return out
+    from scipy.interpolate import CubicSpline
+
+    return CubicSpline(x, y, axis=0)(u)
 
 
 def local_linear(x_out: np.ndarray, x_in: np.ndarray, values: np.ndarray, sigma: float) -> np.ndarray:
@@ -335,9 +376,7 @@ def local_linear(x_out: np.ndarray, x_in: np.ndarray, values: np.ndarray, sigma:
     c = 0.5 * (x_in[0] + x_in[-1])
     x = (x_in - c) / sigma
     y = ((x_out - c) / sigma)[:, None]
-    w = np.subtract.outer(y[:, 0], x)
-    w *= w
-    w *= -0.5
+    w = _gauss_exponents(np.ascontiguousarray(y[:, 0]), np.ascontiguousarray(x))  # -(y_i - x_j)^2 / 2, one pass
     np.exp(w, out=w)
     k = values.shape[1]
     m = w @ np.column_stack([np.ones_like(x), x, x * x, values, x[:, None] * values])
@@ -513,3 +552,261 @@ def _swing_twist(r0, r1, turns, u):
     for k, uk in enumerate(u):
         out[k] = r0 @ rotvec_exp(uk * ang * swing_axis) @ rotvec_exp(np.array([0.0, 0.0, uk * phi]))
     return out
+
+
+# ---------------------------------------------------------------- compiled kernels
+# Plain-array loops (numba) for the stroke geometry and the path lookups: each does the
+# arithmetic of the numpy/LAPACK/scipy code it replaces, in the same order (the tests compare
+# them bit for bit with those references); errors and messages stay in the Python above.
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a * b + c rounded once (llvm.fma): what OpenBLAS's level-1/2 kernels do on FMA hardware."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@numba.njit(cache=True)
+def _penta_solve(d0, d1, lam, b):
+    """LAPACK dpbsv (upper, kd = 2) of (I + lam D^T D) x = b, D the second difference
+    (diagonal 1 + lam d0, first off-diagonal lam d1, second lam): dpbtf2's Cholesky (dscal by
+    the reciprocal, dsyr) and dpbtrs's two dtbsv sweeps (a dot, then axpys), as OpenBLAS
+    computes them (fused multiply-adds). Returns (x, info), info > 0 if not positive definite."""
+    n = d0.shape[0]
+    a0 = np.empty(n)  # U[j, j]
+    a1 = np.zeros(n)  # U[j - 1, j]
+    a2 = np.zeros(n)  # U[j - 2, j]
+    for j in range(n):
+        a0[j] = 1.0 + lam * d0[j]
+    for j in range(1, n):
+        a1[j] = lam * d1[j - 1]
+    for j in range(2, n):
+        a2[j] = lam
+    for j in range(n):
+        ajj = a0[j]
+        if not ajj > 0.0:
+            return b.copy(), j + 1
+        ajj = math.sqrt(ajj)
+        a0[j] = ajj
+        if j + 1 < n:
+            r = 1.0 / ajj
+            a1[j + 1] *= r
+            x0 = a1[j + 1]
+            if j + 2 < n:
+                a2[j + 2] *= r
+            if x0 != 0.0:
+                a0[j + 1] = _fma(x0, -x0, a0[j + 1])
+            if j + 2 < n:
+                x1 = a2[j + 2]
+                if x1 != 0.0:
+                    a1[j + 2] = _fma(x0, -x1, a1[j + 2])
+                    a0[j + 2] = _fma(x1, -x1, a0[j + 2])
+    x = b.copy()
+    for c in range(b.shape[1]):
+        for i in range(n):  # U^T y = b
+            if i >= 1:
+                dot = 0.0
+                if i >= 2:
+                    dot = _fma(a2[i], x[i - 2, c], dot)
+                dot = _fma(a1[i], x[i - 1, c], dot)
+                x[i, c] -= dot
+            x[i, c] /= a0[i]
+        for i in range(n - 1, -1, -1):  # U x = y
+            x[i, c] /= a0[i]
+            t = -x[i, c]
+            if i >= 2:
+                x[i - 2, c] = _fma(t, a2[i], x[i - 2, c])
+            if i >= 1:
+                x[i - 1, c] = _fma(t, a1[i], x[i - 1, c])
+    return x, 0
+
+
+@numba.njit(cache=True)
+def _below(value, cap, scale):
+    """1 if value <= cap for sure, 0 if not for sure, -1 if within round-off of the cap."""
+    if abs(value - cap) <= 1e-9 * (abs(cap) + scale):
+        return -1
+    return 1 if value <= cap else 0
+
+
+@numba.njit(cache=True)
+def _whittaker_step(points, normals, d0, d1, lam, tol2, depth_tol, cap_along, cap_across):
+    """One trial weight of the Whittaker smoothing: (x, verdict), verdict 1 if x passes all four
+    checks of :func:`_whittaker_reference`, 0 if one fails, -1 if a check lies within round-off
+    of its cap (the sums here run in another order than numpy's) or the solve failed."""
+    x, info = _penta_solve(d0, d1, lam, points)
+    if info != 0:
+        return x, -1
+    max_across = 0.0
+    max_along = 0.0
+    sum_along = 0.0
+    sum_across = 0.0
+    max_rr = 0.0
+    sum_rr = 0.0
+    for i in range(points.shape[0]):
+        r0 = x[i, 0] - points[i, 0]
+        r1 = x[i, 1] - points[i, 1]
+        r2 = x[i, 2] - points[i, 2]
+        along = (r0 * normals[i, 0] + r2 * normals[i, 2]) + r1 * normals[i, 1]
+        rr = (r0 * r0 + r2 * r2) + r1 * r1
+        across2 = max(rr - along * along, 0.0)
+        if not (math.isfinite(along) and math.isfinite(rr)):
+            return x, -1
+        max_across = max(max_across, across2)
+        max_along = max(max_along, abs(along))
+        sum_along += along * along
+        sum_across += across2
+        max_rr = max(max_rr, rr)
+        sum_rr += rr
+    checks = (_below(max_across, tol2, max_rr), _below(max_along, depth_tol, math.sqrt(max_rr)),
+              _below(sum_along, cap_along, sum_rr), _below(sum_across, cap_across, sum_rr))
+    if min(checks) == 0:
+        return x, 0
+    return x, min(checks)
+
+
+@numba.njit(cache=True)
+def _not_a_knot_spline_at(x, y, u):
+    """scipy.interpolate.CubicSpline(x, y, axis=0) at u, n >= 4 knots: the slopes from the
+    tridiagonal not-a-knot system by LAPACK dgtsv (partial pivoting), the Hermite
+    coefficients, PPoly's evaluation (sum of c_k t^k, half-open intervals, the last closed).
+    Returns (values [len(u), d], info), info > 0 for a singular system."""
+    n = x.shape[0]
+    m = y.shape[1]
+    dx = np.empty(n - 1)
+    for i in range(n - 1):
+        dx[i] = x[i + 1] - x[i]
+    slope = np.empty((n - 1, m))
+    for i in range(n - 1):
+        for k in range(m):
+            slope[i, k] = (y[i + 1, k] - y[i, k]) / dx[i]
+    d = np.empty(n)
+    du = np.empty(n - 1)
+    dl = np.empty(n - 1)
+    b = np.empty((n, m))
+    for i in range(1, n - 1):
+        d[i] = 2 * (dx[i - 1] + dx[i])
+        du[i] = dx[i - 1]
+        dl[i - 1] = dx[i]
+        for k in range(m):
+            b[i, k] = 3 * (dx[i] * slope[i - 1, k] + dx[i - 1] * slope[i, k])
+    d[0] = dx[1]
+    du[0] = x[2] - x[0]
+    dd = x[2] - x[0]
+    for k in range(m):
+        b[0, k] = ((dx[0] + 2 * dd) * dx[1] * slope[0, k] + dx[0] ** 2 * slope[1, k]) / dd
+    d[n - 1] = dx[n - 3]
+    dl[n - 2] = x[n - 1] - x[n - 3]
+    dd = x[n - 1] - x[n - 3]
+    for k in range(m):
+        b[n - 1, k] = (dx[n - 2] ** 2 * slope[n - 3, k] + (2 * dd + dx[n - 2]) * dx[n - 3] * slope[n - 2, k]) / dd
+    # dgtsv: elimination with row interchanges, then the back substitution
+    for i in range(n - 1):
+        if abs(d[i]) >= abs(dl[i]):
+            if d[i] == 0.0:
+                return np.empty((0, m)), i + 1
+            fact = dl[i] / d[i]
+            d[i + 1] = d[i + 1] - fact * du[i]
+            for k in range(m):
+                b[i + 1, k] = b[i + 1, k] - fact * b[i, k]
+            if i < n - 2:
+                dl[i] = 0.0
+        else:
+            fact = d[i] / dl[i]
+            d[i] = dl[i]
+            temp = d[i + 1]
+            d[i + 1] = du[i] - fact * temp
+            if i < n - 2:
+                dl[i] = du[i + 1]
+                du[i + 1] = -fact * dl[i]
+            du[i] = temp
+            for k in range(m):
+                temp = b[i, k]
+                b[i, k] = b[i + 1, k]
+                b[i + 1, k] = temp - fact * b[i + 1, k]
+    if d[n - 1] == 0.0:
+        return np.empty((0, m)), n
+    for k in range(m):
+        b[n - 1, k] = b[n - 1, k] / d[n - 1]
+        b[n - 2, k] = (b[n - 2, k] - du[n - 2] * b[n - 1, k]) / d[n - 2]
+        for i in range(n - 3, -1, -1):
+            b[i, k] = (b[i, k] - du[i] * b[i + 1, k] - dl[i] * b[i + 2, k]) / d[i]
+    out = np.empty((u.shape[0], m))
+    j = 0
+    for q in range(u.shape[0]):
+        uq = u[q]
+        if uq >= x[n - 1]:
+            j = n - 2
+        elif uq < x[0]:
+            j = 0
+        else:
+            if uq < x[j]:
+                j = 0
+            while uq >= x[j + 1]:
+                j += 1
+        t = uq - x[j]
+        for k in range(m):
+            tt = (b[j, k] + b[j + 1, k] - 2 * slope[j, k]) / dx[j]
+            c1 = (slope[j, k] - b[j, k]) / dx[j] - tt
+            z = t
+            res = 0.0 + y[j, k]
+            res = res + b[j, k] * z
+            z = z * t
+            res = res + c1 * z
+            z = z * t
+            res = res + (tt / dx[j]) * z
+            out[q, k] = res
+    return out, 0
+
+
+@numba.njit(cache=True)
+def _gauss_exponents(y, x):
+    """-(y_i - x_j)^2 / 2 [len(y), len(x)], as numpy's subtract.outer, square, times -0.5."""
+    out = np.empty((y.shape[0], x.shape[0]))
+    for i in range(y.shape[0]):
+        for j in range(x.shape[0]):
+            d = y[i] - x[j]
+            d = d * d
+            out[i, j] = d * -0.5
+    return out
+
+
+@numba.njit(cache=True)
+def _position_and_zaxis(s, seg, seg_ok, positions, dpos, z, dz, q):
+    """PosePath.position_and_zaxis_at: per query the segment (s clipped to the path, the last
+    segment closed), the linear position and z axis in it, z normalised."""
+    n = s.shape[0]
+    pos = np.empty((q.shape[0], 3))
+    zax = np.empty((q.shape[0], 3))
+    top = s[n - 1]
+    for k in range(q.shape[0]):
+        v = q[k]
+        if v < 0.0:
+            v = 0.0
+        elif v > top:
+            v = top
+        if v != v:
+            i = n - 2
+        else:
+            i = np.searchsorted(s, v, side="right") - 1
+            i = min(max(i, 0), n - 2)
+        u = (v - s[i]) / seg[i]
+        if not seg_ok[i]:
+            u = 0.0
+        for c in range(3):
+            pos[k, c] = dpos[i, c] * u + positions[i, c]
+        z0 = dz[i, 0] * u + z[i, 0]
+        z1 = dz[i, 1] * u + z[i, 1]
+        z2 = dz[i, 2] * u + z[i, 2]
+        norm = math.sqrt((z0 * z0 + z1 * z1) + z2 * z2)
+        zax[k, 0] = z0 / norm
+        zax[k, 1] = z1 / norm
+        zax[k, 2] = z2 / norm
+    return pos, zax

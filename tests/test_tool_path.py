@@ -1,0 +1,202 @@
+"""planning.tool_path's compiled kernels against plain numpy/LAPACK/scipy references kept
+here (seeded sweeps), and the stroke geometry's fast paths against the code they replace."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.interpolate import CubicSpline
+from scipy.linalg import lapack
+
+from planning import tool_path as tp
+from planning.kinematics import rotvec_log_batch
+
+
+def _second_difference_band(n):
+    d0 = np.full(n, 6.0)
+    d0[[0, -1]] = 1.0
+    d0[[1, -2]] = 5.0
+    d1 = np.full(n - 1, -4.0)
+    d1[[0, -1]] = -2.0
+    return d0, d1
+
+
+def _noisy_stroke(rng, n, noise_m):
+    t = np.linspace(0.0, 1.0, n)
+    pts = np.stack([0.3 * t, 0.05 * np.sin(3 * t), 0.02 * t * t], axis=1) + rng.normal(scale=noise_m, size=(n, 3))
+    nrm = np.stack([0.1 * np.cos(2 * t), -0.2 * t, np.ones(n)], axis=1)
+    return pts, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+
+
+def test_penta_solve_is_lapack_dpbsv():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        n = int(rng.integers(5, 120))
+        d0, d1 = _second_difference_band(n)
+        lam = 10.0 ** rng.uniform(-6, 8)
+        b = rng.normal(size=(n, 3))
+        ab = np.zeros((3, n))
+        ab[2], ab[1, 1:], ab[0, 2:] = 1.0 + lam * d0, lam * d1, lam
+        _, ref, info = lapack.dpbsv(ab, b)
+        x, info_k = tp._penta_solve(d0, d1, lam, b)
+        assert info == info_k == 0
+        # bit for bit where OpenBLAS fuses its multiply-adds (x86-64 with FMA); round-off elsewhere
+        np.testing.assert_allclose(x, ref, rtol=1e-10, atol=1e-14 * np.abs(ref).max())
+
+
+def test_penta_solve_refuses_an_indefinite_band():
+    d0, d1 = _second_difference_band(8)
+    _, info = tp._penta_solve(d0, d1, -1.0, np.ones((8, 3)))
+    assert info > 0
+
+
+def test_whittaker_step_verdicts_are_the_references():
+    rng = np.random.default_rng(1)
+    decided = 0
+    for _ in range(60):
+        n = int(rng.integers(6, 90))
+        pts, nrm = _noisy_stroke(rng, n, 10.0 ** rng.uniform(-5, -3))
+        d0, d1 = _second_difference_band(n)
+        caps = (10.0 ** rng.uniform(-8, -6), 10.0 ** rng.uniform(-4, -2), n * 10.0 ** rng.uniform(-10, -7),
+                n * 10.0 ** rng.uniform(-10, -7))
+        for lam in 10.0 ** np.linspace(-6, 8, 15):
+            x, verdict = tp._whittaker_step(pts, nrm, d0, d1, lam, *caps)
+            ref_x, ok = tp._whittaker_reference(pts, nrm, d0, d1, lam, caps)
+            np.testing.assert_allclose(x, ref_x, rtol=1e-10, atol=1e-16)
+            if verdict >= 0:
+                decided += 1
+                assert bool(verdict) == ok
+    assert decided > 500
+
+
+def test_whittaker_step_defers_a_check_at_its_cap():
+    rng = np.random.default_rng(2)
+    pts, nrm = _noisy_stroke(rng, 30, 1e-4)
+    d0, d1 = _second_difference_band(30)
+    x, _ = tp._whittaker_reference(pts, nrm, d0, d1, 10.0, (1.0, 1.0, 1.0, 1.0))
+    along, across2 = tp._whittaker_residual(pts, nrm, x)
+    caps = (1.0, float(np.abs(along).max()), 1.0, 1.0)  # the depth check exactly at its cap
+    assert tp._whittaker_step(pts, nrm, d0, d1, 10.0, *caps)[1] == -1
+
+
+def _smooth_positions_reference(arc, points, normals, u, tol_m, depth_tol_m):
+    """The numpy/LAPACK/scipy bisection tool_path used before its compiled step."""
+    n = len(points)
+    if n < 5 or (tol_m <= 0 and depth_tol_m <= 0):
+        return CubicSpline(arc, points, axis=0)(u), 0.0
+    d0, d1 = _second_difference_band(n)
+    tangent = np.gradient(points, arc, axis=0)
+    side = np.cross(tangent, normals)
+    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
+    d4 = np.diff(points, 4, axis=0)
+    noise_along = 1.4826 * float(np.median(np.abs(np.sum(d4 * normals[2:-2], axis=1)))) / math.sqrt(70.0)
+    noise_across = 1.4826 * float(np.median(np.abs(np.sum(d4 * side[2:-2], axis=1)))) / math.sqrt(70.0)
+    caps = (tol_m**2, depth_tol_m, n * noise_along**2, n * noise_across**2)
+    lo, hi, best = -6.0, 8.0, (points, 0.0)
+    x, ok = tp._whittaker_reference(points, normals, d0, d1, 10.0 ** hi, caps)
+    if ok:
+        best = (x, tp._whittaker_deviation(points, normals, x))
+    else:
+        for _ in range(14):
+            mid = 0.5 * (lo + hi)
+            x, ok = tp._whittaker_reference(points, normals, d0, d1, 10.0 ** mid, caps)
+            if ok:
+                best, lo = (x, tp._whittaker_deviation(points, normals, x)), mid
+            else:
+                hi = mid
+    return CubicSpline(arc, best[0], axis=0)(u), best[1]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_smooth_positions_matches_the_reference(seed):
+    rng = np.random.default_rng(10 + seed)
+    n = int(rng.integers(3, 90))
+    pts, nrm = _noisy_stroke(rng, n, [0.0, 1e-5, 1e-4, 5e-4, 2e-3, 1e-4][seed])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    u = np.linspace(0.0, arc[-1], 300)
+    got, dev = tp._smooth_positions(arc, pts, nrm, u, 0.3e-3, 1e-3)
+    ref, ref_dev = _smooth_positions_reference(arc, pts, nrm, u, 0.3e-3, 1e-3)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+    assert dev == pytest.approx(ref_dev, rel=1e-9, abs=1e-15)
+    assert dev <= math.hypot(0.3e-3, 1e-3) + 1e-12
+
+
+def test_spline_kernel_is_scipys_cubic_spline():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        n = int(rng.integers(2, 100))
+        x = np.concatenate([[0.0], np.cumsum(rng.uniform(1e-4, 1e-2, n - 1))])
+        y = np.cumsum(rng.normal(size=(n, 3)), axis=0) * 0.01
+        # inside, the knots themselves, both ends and beyond them (extrapolation)
+        u = np.sort(np.concatenate([rng.uniform(-0.01, x[-1] + 0.01, 50), x, np.linspace(0.0, x[-1], 200)]))
+        assert np.array_equal(tp._spline_at(x, y, u), CubicSpline(x, y, axis=0)(u))
+
+
+def _local_linear_weights_reference(x_out, x_in, sigma):
+    c = 0.5 * (x_in[0] + x_in[-1])
+    w = np.subtract.outer((x_out - c) / sigma, (x_in - c) / sigma)
+    w *= w
+    w *= -0.5
+    return np.exp(w)
+
+
+def test_gauss_exponents_are_numpys():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        a, b = np.sort(rng.uniform(-20, 20, int(rng.integers(1, 300)))), np.sort(rng.uniform(-20, 20, int(rng.integers(1, 300))))
+        ref = np.subtract.outer(a, b)
+        ref *= ref
+        ref *= -0.5
+        assert np.array_equal(tp._gauss_exponents(a, b), ref)
+
+
+def _position_and_zaxis_reference(path, s_query):
+    """The numpy gathers PosePath.position_and_zaxis_at used before its compiled pass."""
+    i, u = path._locate(s_query)
+    u = u[:, None]
+    pos = path._dpos.take(i, axis=0) * u + path.positions.take(i, axis=0)
+    z = path._dz.take(i, axis=0) * u + path._z.take(i, axis=0)
+    return pos, z / np.linalg.norm(z, axis=1, keepdims=True)
+
+
+def _random_path(rng, m, repeat_s=False):
+    s = np.concatenate([[0.0], np.cumsum(rng.uniform(1e-4, 2e-3, m - 1))])
+    if repeat_s:
+        s[m // 2] = s[m // 2 - 1]  # a zero-length segment
+    rots = np.stack([tp.tool_frames(rng.normal(size=(1, 3)), rng.normal(size=(1, 3)), "test")[0] for _ in range(m)])
+    return tp.PosePath(s, rng.normal(size=(m, 3)), rots)
+
+
+def test_position_and_zaxis_at_is_the_numpy_lookup():
+    rng = np.random.default_rng(5)
+    for k in range(30):
+        path = _random_path(rng, int(rng.integers(2, 200)), repeat_s=k % 3 == 0)
+        q = np.concatenate([rng.uniform(-0.01, path.length + 0.01, 400), path.s, [0.0, path.length]])
+        got = path.position_and_zaxis_at(q)
+        ref = _position_and_zaxis_reference(path, q)
+        assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])
+        # and it agrees with the plain lookups
+        np.testing.assert_allclose(got[0], path.positions_at(q), atol=1e-15)
+        np.testing.assert_allclose(got[1], path.zaxis_at(q), atol=1e-15)
+
+
+def test_normal_line_rotations_are_the_general_ones():
+    rng = np.random.default_rng(6)
+    for _ in range(10):
+        rot = tp.tool_frames(rng.normal(size=(1, 3)), rng.normal(size=(1, 3)), "test")[0]
+        normal = -rot[:, 2]
+        line = tp._normal_line(rng.normal(size=3), normal, rot, 0.05, -0.01, 3, tp.ToolPathSettings(), "descend")
+        rel = np.einsum("nji,njk->nik", line.rotations[:-1], line.rotations[1:])
+        assert np.array_equal(line._omega, rotvec_log_batch(rel))
+
+
+def test_stroke_twist_is_the_sum_of_relative_rotations():
+    rng = np.random.default_rng(7)
+    t = np.linspace(0.0, 1.0, 40)
+    pts = np.stack([0.2 * np.cos(3 * t), 0.2 * np.sin(3 * t), 0.01 * t], axis=1) + rng.normal(scale=1e-4, size=(40, 3))
+    nrm = np.tile([0.0, 0.0, 1.0], (40, 1))
+    g = tp.stroke_geometry(pts, nrm, tp.ToolPathSettings(), "stroke 0")
+    rel = np.einsum("nji,njk->nik", g.contact.rotations[:-1], g.contact.rotations[1:])
+    assert g.twist_rad == float(np.sum(rotvec_log_batch(rel)[:, 2]))
+    # the tool turns with the arc, 3 rad about +z, which is about its own axis (-normal) backwards
+    assert g.twist_rad == pytest.approx(-3.0, abs=0.1)
