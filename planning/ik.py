@@ -1,9 +1,9 @@
 """Inverse kinematics of one arm (the lift held at a given value), and IK along a path.
 
 Damped Gauss-Newton on the TCP pose error (position; rotation as a rotation vector, weighted
-by ``rot_weight_m`` so both are in metres) with pinocchio's Jacobian, steps clamped to the
-joint limits. It converges to 1e-5 m and 1e-4 rad by default, well inside the required
-0.1 mm / 0.1 deg. Along a path, every knot is warm-started from the previous solution, so the
+by ``rot_weight_m`` so both are in metres), steps clamped to the joint limits; the iterations
+run compiled in planning.ik_kernel, whose pose and Jacobian the tests hold to pinocchio's. It
+converges to 1e-5 m and 1e-4 rad by default, well inside the required 0.1 mm / 0.1 deg. Along a path, every knot is warm-started from the previous solution, so the
 arm stays on one configuration branch; a step that jumps (a flip) or fails is subdivided, and
 what still fails is reported with its knot index, before anything moves.
 """
@@ -11,14 +11,12 @@ what still fails is reported with its knot index, before anything moves.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import numpy as np
-from scipy.linalg import lapack
 
-from planning import PlanningError
-from planning.kinematics import rotation_angle, rotvec_exp, rotvec_log, rotvec_log_batch
+from planning import PlanningError, ik_kernel
+from planning.kinematics import axis_rotations, rotation_angle, rotvec_log
 from planning.robot import ARM_COLUMNS, RobotModel
 
 
@@ -58,83 +56,26 @@ class IKResult:
 def solve(robot: RobotModel, arm: str, target: np.ndarray, q_seed: np.ndarray, s: IKSettings) -> IKResult:
     """Solve the arm's 6 joints so its TCP reaches ``target`` [4, 4]; the other 7 stay as seeded.
 
-    Each iteration is one pinocchio pose + Jacobian and a 6x6 Cholesky solve (LAPACK directly:
-    numpy's solve costs more in checks than the solve itself); the smallest singular value
-    is computed once, at the solution."""
-    cols = _ARM_SLICE[arm]
-    lo, hi = robot.pos_min[cols], robot.pos_max[cols]
+    The iterations run compiled (planning.ik_kernel.solve, on the robot's chain arrays): each
+    one the TCP pose and Jacobian, the damped normal equations by a 6x6 Cholesky, the step
+    clamped; the smallest singular value is computed once, at the solution."""
     q = np.array(q_seed, dtype=float)
-    qa = q[cols]
-    p_t, r_t = target[:3, 3], target[:3, :3]
-    w = s.rot_weight_m
-    weights = _weights(w)
-    pos_err = rot_err = math.inf
-    at_limit = False
-    damped = _damping(s.damping)
-    e = np.empty(6)
-    for it in range(s.max_iterations + 1):
-        pose, jac = robot.arm_pose_jacobian(q, arm)
-        e[:3] = p_t - pose[:3, 3]
-        e[3:] = _rotvec(r_t.dot(pose[:3, :3].T))
-        pos_err = math.sqrt(e[:3].dot(e[:3]))
-        rot_err = math.sqrt(e[3:].dot(e[3:]))
-        j = jac * weights
-        if pos_err <= s.pos_tol_m and rot_err <= s.rot_tol_rad:
-            return IKResult(q, True, pos_err, rot_err, it, _sigma_min(j), at_limit)
-        if it == s.max_iterations:
-            break
-        e[3:] *= w
-        a = j.dot(j.T)
-        a += damped
-        _, x, info = lapack.dposv(a, e)
-        dq = j.T.dot(x if info == 0 else np.linalg.solve(a, e))
-        big = float(np.abs(dq).max())
-        if big > s.max_step_rad:
-            dq *= s.max_step_rad / big
-        step = qa + dq
-        qa = np.minimum(np.maximum(step, lo), hi)
-        at_limit = bool((qa != step).any())
-        q[cols] = qa
-    sigma = _sigma_min(robot.arm_pose_jacobian(q, arm)[1] * weights)
-    return IKResult(q, False, pos_err, rot_err, s.max_iterations, sigma, at_limit)
+    return IKResult(q, *_kernel_solve(robot, arm, target, q, s, 0))
+
+
+def _kernel_solve(robot: RobotModel, arm: str, target: np.ndarray, q: np.ndarray, s: IKSettings, min_iterations: int):
+    """ik_kernel.solve on q [13] in place: (converged, pos_err_m, rot_err_rad, iterations, sigma_min, at_limit)."""
+    cols = _ARM_SLICE[arm]
+    c = robot.kernel_chain(arm)
+    return ik_kernel.solve(c.rot, c.trans, c.prismatic, c.columns, c.held, c.tip_rot, c.tip_trans, q,
+                           robot.pos_min[cols], robot.pos_max[cols], np.ascontiguousarray(target, dtype=float),
+                           s.pos_tol_m, s.rot_tol_rad, s.max_iterations, min_iterations, s.damping,
+                           s.max_step_rad, s.rot_weight_m)
 
 
 # each arm's joint columns as a slice (views, not copies, in the inner loop)
 _ARM_SLICE = {arm: slice(int(c[0]), int(c[-1]) + 1) for arm, c in ARM_COLUMNS.items()}
 assert all(np.array_equal(np.arange(13)[_ARM_SLICE[a]], ARM_COLUMNS[a]) for a in ARM_COLUMNS)
-
-
-@functools.lru_cache(maxsize=8)
-def _weights(rot_weight_m: float) -> np.ndarray:
-    """Error weights [6, 1]: metres for position, rotation times ``rot_weight_m``."""
-    w = np.array([[1.0], [1.0], [1.0], [rot_weight_m], [rot_weight_m], [rot_weight_m]])
-    w.flags.writeable = False
-    return w
-
-
-@functools.lru_cache(maxsize=8)
-def _damping(damping: float) -> np.ndarray:
-    d = damping * np.eye(6)
-    d.flags.writeable = False
-    return d
-
-
-def _sigma_min(j: np.ndarray) -> float:
-    """Smallest singular value of the 6x6 weighted Jacobian (LAPACK dgesdd, values only)."""
-    _, sv, _, info = lapack.dgesdd(j, compute_uv=0)
-    return float(sv[-1]) if info == 0 else float(np.linalg.svd(j, compute_uv=False)[-1])
-
-
-def _rotvec(r: np.ndarray) -> np.ndarray:
-    """log of a rotation close to identity (the IK error), in scalar math on Python floats;
-    the general case goes to planning.kinematics.rotvec_log."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r.tolist()
-    c = (r00 + r11 + r22 - 1.0) * 0.5
-    if c < 0.99:
-        return rotvec_log(r)
-    angle = math.acos(min(1.0, c))
-    f = 0.5 + angle * angle / 12.0 if angle < 1e-4 else angle / (2.0 * math.sin(angle))
-    return np.array([(r21 - r12) * f, (r02 - r20) * f, (r10 - r01) * f])
 
 
 def _failure(res: IKResult, s: IKSettings) -> str | None:
@@ -150,9 +91,20 @@ def _failure(res: IKResult, s: IKSettings) -> str | None:
 
 def interpolate_pose(a: np.ndarray, b: np.ndarray, u: float) -> np.ndarray:
     """Straight line in position, geodesic (slerp) in rotation."""
-    out = np.eye(4)
-    out[:3, 3] = (1 - u) * a[:3, 3] + u * b[:3, 3]
-    out[:3, :3] = a[:3, :3] @ rotvec_exp(u * rotvec_log(a[:3, :3].T @ b[:3, :3]))
+    return interpolate_poses(a, b, np.array([u], float))[0]
+
+
+def interpolate_poses(a: np.ndarray, b: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """:func:`interpolate_pose` at the fractions u [n] at once: poses [n, 4, 4]."""
+    out = np.zeros((len(u), 4, 4))
+    out[:, 3, 3] = 1.0
+    out[:, :3, 3] = (1 - u)[:, None] * a[:3, 3] + u[:, None] * b[:3, 3]
+    v = rotvec_log(a[:3, :3].T @ b[:3, :3])
+    angle = math.sqrt(v.dot(v))
+    if angle < 1e-12:
+        out[:, :3, :3] = a[:3, :3]
+    else:
+        out[:, :3, :3] = a[:3, :3] @ axis_rotations(v / angle, u * angle)
     return out
 
 
@@ -167,9 +119,10 @@ def solve_continuous(robot: RobotModel, arm: str, target: np.ndarray, q_start: n
         steps = max(1, int(math.ceil(max(dist / 0.05, ang / 0.25))))
     q = np.array(q_start, float)
     cols = ARM_COLUMNS[arm]
+    via = interpolate_poses(start, target, np.arange(1, steps) / steps)
     for k in range(1, steps + 1):
         # the last step aims at the target itself (slerp near 180 deg is not exact)
-        res = solve(robot, arm, target if k == steps else interpolate_pose(start, target, k / steps), q, s)
+        res = solve(robot, arm, target if k == steps else via[k - 1], q, s)
         why = _failure(res, s) if k == steps else (None if res.converged else _failure(res, s))
         if why:
             raise IKError(why)
@@ -184,73 +137,66 @@ def solve_path(robot: RobotModel, arm: str, targets: np.ndarray, q_first: np.nda
     """IK for poses ``targets`` [K, 4, 4] in order, warm-started knot to knot from ``q_first``
     (a configuration that already reaches targets[0] or is close to it). ``lift`` [K]
     prescribes the lift per knot (None: keep q_first's). Returns Q [K, 13]; only the arm's
-    columns and the lift change. Raises IKError naming the knot index."""
-    cols = _ARM_SLICE[arm]
-    lo, hi = robot.pos_min[cols], robot.pos_max[cols]
+    columns and the lift change. Raises IKError naming the knot index.
+
+    The knots that solve at once, without a jump, go compiled (planning.ik_kernel.solve_path);
+    one that fails or jumps comes back here (:func:`_path_knot`), then the kernel resumes."""
     out = np.empty((len(targets), len(q_first)))
     q = np.array(q_first, float)
-    for k, target in enumerate(targets):
-        if lift is not None:
-            q[0] = lift[k]
-        seed = q
-        if k >= 2:  # predict from the last two knots: one Newton step fewer on a smooth path
-            seed = q.copy()
-            seed[cols] = np.minimum(np.maximum(2 * out[k - 1, cols] - out[k - 2, cols], lo), hi)
-        res = solve(robot, arm, target, seed, s)
-        why = _failure(res, s)
-        jump = float(np.abs(res.q[cols] - q[cols]).max()) if why is None else 0.0
-        if (why is not None or jump > s.max_knot_step_rad) and k > 0:
-            # subdivide from the previous knot: a real flip stays a jump, a big step goes away
-            res, why, jump = _subdivide(robot, arm, targets[k - 1], target, out[k - 1], q[0], s)
-        if why is not None:
-            raise IKError(why, k)
-        if jump > s.max_knot_step_rad:
-            j = int(np.argmax(np.abs(res.q[cols] - q[cols])))
-            raise IKError(f"configuration flip: joint {robot.joint_names[cols.start + j]} would jump "
-                          f"{math.degrees(jump):.1f} deg between neighbouring points", k)
-        q = res.q
-        out[k] = q
-    return out
+    targets = np.ascontiguousarray(targets, dtype=float)
+    lifts = np.full(len(targets), q[0]) if lift is None else np.ascontiguousarray(lift, dtype=float)
+    cols = _ARM_SLICE[arm]
+    c = robot.kernel_chain(arm)
+    k = 0
+    while True:
+        k = ik_kernel.solve_path(c.rot, c.trans, c.prismatic, c.columns, c.held, c.tip_rot, c.tip_trans, targets,
+                                 lifts, q, out, k, robot.pos_min[cols], robot.pos_max[cols], s.pos_tol_m,
+                                 s.rot_tol_rad, s.max_iterations, s.damping, s.max_step_rad, s.rot_weight_m,
+                                 s.min_singular_value, s.max_knot_step_rad)
+        if k == len(targets):
+            return out
+        q = _path_knot(robot, arm, targets, q, out, k, s)
+        k += 1
+
+
+def _path_knot(robot: RobotModel, arm: str, targets: np.ndarray, q: np.ndarray, out: np.ndarray, k: int,
+               s: IKSettings) -> np.ndarray:
+    """Knot k of :func:`solve_path` from the previous solution q (the knot's lift set): the
+    predicted seed, the solve, and if that fails or jumps a subdivided step from the previous
+    knot. Writes out[k] and returns it; raises IKError for a failure or a flip."""
+    cols = _ARM_SLICE[arm]
+    lo, hi = robot.pos_min[cols], robot.pos_max[cols]
+    target = targets[k]
+    seed = q
+    if k >= 2:  # predict from the last two knots: one Newton step fewer on a smooth path
+        seed = q.copy()
+        seed[cols] = np.minimum(np.maximum(2 * out[k - 1, cols] - out[k - 2, cols], lo), hi)
+    res = solve(robot, arm, target, seed, s)
+    why = _failure(res, s)
+    jump = float(np.abs(res.q[cols] - q[cols]).max()) if why is None else 0.0
+    if (why is not None or jump > s.max_knot_step_rad) and k > 0:
+        # subdivide from the previous knot: a real flip stays a jump, a big step goes away
+        res, why, jump = _subdivide(robot, arm, targets[k - 1], target, out[k - 1], q[0], s)
+    if why is not None:
+        raise IKError(why, k)
+    if jump > s.max_knot_step_rad:
+        j = int(np.argmax(np.abs(res.q[cols] - q[cols])))
+        raise IKError(f"configuration flip: joint {robot.joint_names[cols.start + j]} would jump "
+                      f"{math.degrees(jump):.1f} deg between neighbouring points", k)
+    out[k] = res.q
+    return res.q
 
 
 def solve_batch(robot: RobotModel, arm: str, targets: np.ndarray, seeds: np.ndarray, s: IKSettings):
-    """:func:`solve` for many targets at once, each from its own seed [M, 13] (knots added
-    between solved ones, seeded by the joint spline through those): the same damped
-    Gauss-Newton steps vectorised over the knots, at least one each (the residual then sits
-    far below the tolerance). Returns (Q [M, 13], ok [M]: converged, not near a singularity).
-    It checks no continuity: the caller compares neighbouring knots."""
-    cols = ARM_COLUMNS[arm]
-    lo, hi = robot.pos_min[cols], robot.pos_max[cols]
-    w = s.rot_weight_m
-    weights = np.array([1.0, 1.0, 1.0, w, w, w])
+    """:func:`solve` for many targets, each from its own seed [M, 13] (knots added between
+    solved ones, seeded by the joint spline through those), at least one Newton step each
+    (the residual then sits far below the tolerance). Returns (Q [M, 13], ok [M]: converged,
+    not near a singularity). It checks no continuity: the caller compares neighbouring knots."""
     q = np.array(seeds, float)
-    m = len(q)
-    ok = np.zeros(m, bool)
-    active = np.arange(m)
-    damped = s.damping * np.eye(6)
-    for it in range(s.max_iterations + 1):
-        poses, jac = robot.arm_poses_jacobians(q[active], arm)
-        e = np.empty((len(active), 6))
-        e[:, :3] = targets[active, :3, 3] - poses[:, :3, 3]
-        e[:, 3:] = rotvec_log_batch(np.einsum("nij,nkj->nik", targets[active, :3, :3], poses[:, :3, :3]))
-        jw = jac * weights[None, :, None]
-        if it >= 1:
-            done = (np.einsum("ij,ij->i", e[:, :3], e[:, :3]) <= s.pos_tol_m**2) & \
-                   (np.einsum("ij,ij->i", e[:, 3:], e[:, 3:]) <= s.rot_tol_rad**2)
-            if done.any():
-                sigma = np.linalg.svd(jw[done], compute_uv=False)[:, -1]
-                ok[active[done]] = sigma >= s.min_singular_value
-                keep = ~done
-                active, e, jw = active[keep], e[keep], jw[keep]
-        if not len(active) or it == s.max_iterations:
-            break
-        e[:, 3:] *= w
-        a = np.einsum("nij,nkj->nik", jw, jw) + damped
-        dq = np.einsum("nji,nj->ni", jw, np.linalg.solve(a, e[:, :, None])[:, :, 0])
-        big = np.abs(dq).max(axis=1)
-        over = big > s.max_step_rad
-        dq[over] *= (s.max_step_rad / big[over])[:, None]
-        q[np.ix_(active, cols)] = np.clip(q[np.ix_(active, cols)] + dq, lo, hi)
+    ok = np.zeros(len(q), bool)
+    for k in range(len(q)):
+        converged, _, _, _, sigma, _ = _kernel_solve(robot, arm, targets[k], q[k], s, 1)
+        ok[k] = converged and sigma >= s.min_singular_value
     return q, ok
 
 
@@ -264,8 +210,8 @@ def _subdivide(robot, arm, prev_target, target, q_prev, lift, s, depth: int = 4)
     worst = 0.0
     res = None
     n = 2 ** depth
-    for k in range(1, n + 1):
-        res = solve(robot, arm, interpolate_pose(prev_target, target, k / n), q, s)
+    for sub_target in interpolate_poses(prev_target, target, np.arange(1, n + 1) / n):
+        res = solve(robot, arm, sub_target, q, s)
         why = _failure(res, s)
         if why is not None:
             return res, why, 0.0

@@ -197,3 +197,99 @@ def test_batched_newton_steps_report_an_unreachable_target(robot):
     targets[1, :3, 3] += [3.0, 0.0, 0.0]  # 3 m away: out of reach
     _, ok = solve_batch(robot, "left", targets, q, SETTINGS)
     assert ok.tolist() == [True, False]
+
+
+def test_compiled_path_loop_equals_the_knot_by_knot_reference(robot, monkeypatch):
+    """The compiled loop of solve_path gives, bit for bit, what the Python knot step
+    (planning.ik._path_knot: prediction, solve, checks) gives knot after knot, also when
+    some knots go back to Python for subdivision and the loop resumes after them."""
+    from planning import ik
+
+    reference = ik._path_knot
+    fallbacks = []
+    monkeypatch.setattr(ik, "_path_knot", lambda *a: fallbacks.append(a[5]) or reference(*a))
+    rng = np.random.default_rng(31)
+    for arm in ("left", "right"):
+        q0 = robot.home_q.copy()
+        start = robot.fk_arm(q0, arm)
+        end = start.copy()
+        end[:3, 3] += rng.uniform(-0.04, 0.04, 3)
+        end[:3, :3] = end[:3, :3] @ rotvec_exp(rng.uniform(-0.2, 0.2, 3))
+        targets = np.array([interpolate_pose(start, end, u) for u in np.linspace(0, 1, 40)])
+        lift = np.linspace(q0[0], q0[0] - 0.05, 40)
+        # the second allowance is below the left arm's last steps: those are subdivided
+        for s in (SETTINGS, IKSettings(max_knot_step_rad=0.03)):
+            got = solve_path(robot, arm, targets, q0, lift, s)
+            ref = np.empty_like(got)
+            q = q0.copy()
+            for k in range(len(targets)):
+                q = q.copy()
+                q[0] = lift[k]
+                q = reference(robot, arm, targets, q, ref, k, s)
+            np.testing.assert_array_equal(got, ref)
+    assert fallbacks == [36, 37, 38, 39]
+
+
+def test_compiled_rotation_error_is_the_log_map(robot):
+    """The kernel's rotation error log(R_target R^T) against planning.kinematics.rotvec_log,
+    near 0, in between and near 180 degrees (where the axis comes from the symmetric part)."""
+    from planning import ik_kernel
+    from planning.kinematics import rotvec_log
+
+    rng = np.random.default_rng(32)
+    out = np.empty(3)
+    for angle in [0.0, 1e-9, 1e-5, 0.01, 0.1, 0.5, 1.5, 3.0, math.pi - 1e-3, math.pi - 1e-6]:
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            r = rotvec_exp(rng.normal(size=3))
+            r_t = rotvec_exp(angle * axis) @ r
+            ik_kernel._rotvec_error(r_t, r, out)
+            ref = rotvec_log(r_t @ r.T)
+            np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9)
+            # within 0.8 deg of 180 the axis comes from the symmetric part, good to ~(pi - angle)
+            near_pi = math.cos(angle) <= -0.9999
+            np.testing.assert_allclose(out, angle * axis, rtol=0, atol=2 * (math.pi - angle) if near_pi else 1e-9)
+
+
+def test_smallest_singular_value_and_the_singularity_verdict():
+    """One-sided Jacobi against LAPACK's SVD (also for nearly singular matrices), and the
+    Cholesky shortcut's verdict against the SVD's, also within a hair of the bound."""
+    from planning.ik_kernel import singular_values_reach, smallest_singular_value
+
+    rng = np.random.default_rng(33)
+    for k in range(300):
+        u, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+        v, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+        bound = 0.01
+        smallest = [0.0, 1e-9, bound * (1 - 1e-9), bound * (1 + 1e-9), bound * (1 + 1e-5), 0.05][k % 6]
+        sv = np.sort(np.append(rng.uniform(0.05, 1.5, 5), smallest))[::-1]
+        a = u @ np.diag(sv) @ v.T
+        ref = np.linalg.svd(a, compute_uv=False)[-1]
+        got = smallest_singular_value(a)
+        assert abs(got - ref) <= 1e-15 * 4, (got, ref)
+        assert singular_values_reach(a, bound) == (got >= bound)
+        if k % 6 in (0, 1, 2):
+            assert not singular_values_reach(a, bound)
+        if k % 6 in (4, 5):
+            assert singular_values_reach(a, bound)
+    assert math.isnan(smallest_singular_value(np.full((6, 6), np.nan)))
+
+
+def test_batched_interpolation_is_the_slerp(robot):
+    from planning.ik import interpolate_poses
+
+    rng = np.random.default_rng(34)
+    for angle in (0.0, 1e-13, 0.3, 2.0, 3.1):
+        a, b = np.eye(4), np.eye(4)
+        a[:3, :3] = rotvec_exp(rng.normal(size=3))
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        b[:3, :3] = a[:3, :3] @ rotvec_exp(angle * axis)
+        a[:3, 3], b[:3, 3] = rng.normal(size=3), rng.normal(size=3)
+        u = np.linspace(0.0, 1.0, 7)
+        got = interpolate_poses(a, b, u)
+        for uk, g in zip(u, got):
+            np.testing.assert_allclose(g[:3, 3], (1 - uk) * a[:3, 3] + uk * b[:3, 3], rtol=0, atol=1e-15)
+            np.testing.assert_allclose(g[:3, :3], a[:3, :3] @ rotvec_exp(uk * angle * axis), rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(g[3], [0, 0, 0, 1])
