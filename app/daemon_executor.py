@@ -392,8 +392,10 @@ class Execution:
                 force, age = hw.force_reading()
                 if force is not None:
                     self.stats.peak_force_n = max(self.stats.peak_force_n, float(np.linalg.norm(force)))
-                if age is not None and now - stall_end < self.d.safety.force_timeout_ms / 1000.0:
-                    age = 0.0  # an old reading just after a stall of this process: the reader is catching up
+                if now - stall_end < self.d.safety.force_timeout_ms / 1000.0:
+                    # an old reading, or none left young enough, just after a stall of this process:
+                    # the reader is catching up (a sensor that stays silent faults once this window ends)
+                    age = 0.0
                 violation = self.monitor.check_force(force, age, in_contact and not self._stopping)
             if violation is None and hw.camera is not None:
                 hw.camera.check_timeout()
