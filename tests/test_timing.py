@@ -240,3 +240,10 @@ def test_column_extrema_equal_numpys():
         np.testing.assert_array_equal(lo, a.min(axis=0))
         hi, lo = column_extrema(a[::2])  # not contiguous
         np.testing.assert_array_equal(hi, a[::2].max(axis=0))
+
+
+def test_limits_so_small_that_ruckig_has_no_name_for_its_answer_are_a_planning_error():
+    """Ruckig's binding raises ValueError for a result code it does not name (-101: a duration
+    beyond its numeric range); that is a refusal naming the phase, not a traceback."""
+    with pytest.raises(PlanningError, match=r"^stroke 0: Ruckig cannot plan it \(result code -101: limits this small"):
+        path_profile(0.1, 1e-12, 0.25, 2.5, "stroke 0")
