@@ -224,9 +224,13 @@ def open_hardware(d: Daemon) -> Hardware:
     from planning.robot import load_robot
 
     from app.daemon_camera import CameraWatcher
+    from app.warm_up import warm_up
 
     cfg = d.cfg
     robot = load_robot(cfg)
+    # the planner's compiled loops, loaded (or compiled, once per install) before anything streams
+    done = warm_up(cfg, robot)
+    log.info("[planner] warmed up in %.2f s%s", done.seconds, "" if done.complete else f": {done.note}")
     hw = Hardware(robot=robot, planner=Planner(cfg, robot), bridge=None)
     try:
         bcfg = bridge_config(cfg.get("bridge", {}))

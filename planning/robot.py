@@ -187,6 +187,8 @@ class RobotModel:
         self._qbuf = np.zeros(model.nq)
         # the URDF lists the joints in the system order: q goes to pinocchio as it is
         self._same_order = model.nq == JOINT_COUNT and np.array_equal(self.q_index, np.arange(JOINT_COUNT))
+        # the compiled FK (numba) is loaded here, not on a first call in someone's timed loop
+        self.fk_batch(self.home_q)
 
     # ------------------------------------------------------------------ structure
     def _map_joints(self, cfg: RobotConfig) -> None:

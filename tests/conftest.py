@@ -60,3 +60,16 @@ def loopback_only():
     socket.socket.connect = _real_connect  # type: ignore[method-assign]
     socket.socket.connect_ex = _real_connect_ex  # type: ignore[method-assign]
     socket.socket.sendto = _real_sendto  # type: ignore[method-assign]
+
+
+@pytest.fixture(autouse=True, scope="session")
+def planner_compiled():
+    """The planner's compiled loops (numba) in their on-disk cache before any test starts a
+    daemon, a CLI or a recorder process: on a fresh checkout the first warm-up compiles them
+    (10-20 s), and every process after it only loads them."""
+    import config
+    from app.warm_up import warm_up
+
+    done = warm_up(config.load())
+    assert done.complete, done.note
+    yield
