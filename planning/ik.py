@@ -2,9 +2,10 @@
 
 Damped Gauss-Newton on the TCP pose error (position; rotation as a rotation vector, weighted
 by ``rot_weight_m`` so both are in metres), steps clamped to the joint limits; the iterations
-run compiled in planning.ik_kernel, whose pose and Jacobian the tests hold to pinocchio's. It
-converges to 1e-5 m and 1e-4 rad by default, well inside the required 0.1 mm / 0.1 deg. Along a path, every knot is warm-started from the previous solution, so the
-arm stays on one configuration branch; a step that jumps (a flip) or fails is subdivided, and
+run compiled in planning.ik_kernel, whose pose and Jacobian the tests hold to pinocchio's.
+It converges to 1e-5 m and 1e-4 rad by default, well inside the required 0.1 mm / 0.1 deg.
+Along a path, every knot is warm-started from the previous solution, so the arm stays on one
+configuration branch; a step that jumps (a flip) or fails is subdivided, and
 what still fails is reported with its knot index, before anything moves.
 """
 

@@ -1,11 +1,13 @@
 """Rigid-body helpers and batched forward kinematics for the robot model.
 
 Pinocchio (planning.robot) is the kinematic authority: it parses the URDF and gives FK and
-Jacobians for IK. Sampling a program at 1 kHz needs FK of tens of thousands of
-configurations at once, which a per-sample Python loop over pinocchio cannot do inside the
-planning budget, so :class:`ChainFK` evaluates the same serial chains (read from the
-pinocchio model: joint placements, joint axes, frame placements) vectorised in numpy. The
-tests check it against pinocchio to 1e-12.
+Jacobians. Sampling a program at 1 kHz needs FK of tens of thousands of configurations at
+once, which a per-sample Python loop over pinocchio cannot do inside the planning budget, so
+:class:`ChainFK` evaluates the same serial chains (read from the pinocchio model: joint
+placements, joint axes, frame placements): the half-angle tangents by numpy's vectorised
+tan, the rest as a compiled straight-line program (numba, :func:`_fk_run`) that does the
+arithmetic of the numpy passes (:meth:`ChainFK.reference`) in the same order, bit for bit.
+The tests check it against pinocchio to 1e-12.
 """
 
 from __future__ import annotations
