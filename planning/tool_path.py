@@ -66,9 +66,10 @@ class PosePath:
 
     def __init__(self, s, positions, rotations, *, normals=None, point_index=None, height_m=None, kind="",
                  same_rotation=False):
-        self.s = np.asarray(s, float)
-        self.positions = np.asarray(positions, float)
-        self.rotations = np.asarray(rotations, float)
+        # contiguous float64: the compiled lookups see one array type (no new signatures)
+        self.s = np.ascontiguousarray(s, float)
+        self.positions = np.ascontiguousarray(positions, float)
+        self.rotations = np.ascontiguousarray(rotations, float)
         self.normals = None if normals is None else np.asarray(normals, float)
         self.point_index = None if point_index is None else np.asarray(point_index, int)
         self.height_m = None if height_m is None else np.asarray(height_m, float)
@@ -80,7 +81,7 @@ class PosePath:
             self._omega = np.repeat(rotvec_log_batch(rel), len(self.rotations) - 1, axis=0)
         else:
             rel = np.einsum("nji,njk->nik", self.rotations[:-1], self.rotations[1:])
-            self._omega = rotvec_log_batch(rel) if len(rel) else np.zeros((0, 3))
+            self._omega = np.ascontiguousarray(rotvec_log_batch(rel)) if len(rel) else np.zeros((0, 3))
         # per segment, for the interpolation by gathers (take: several times faster than
         # fancy indexing of rows): start, step and the tool z axis
         seg = np.diff(self.s)
@@ -140,12 +141,15 @@ class PosePath:
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
     def poses_at(self, s_query) -> np.ndarray:
-        i, u = self._locate(np.atleast_1d(s_query))
-        out = np.zeros((len(i), 4, 4))
-        out[:, :3, :3] = np.einsum("nij,njk->nik", self.rotations.take(i, axis=0), _exp_batch(self._omega.take(i, axis=0) * u[:, None]))
-        out[:, :3, 3] = self.positions.take(i, axis=0) + u[:, None] * self._dpos.take(i, axis=0)
-        out[:, 3, 3] = 1.0
-        return out
+        """Poses [N, 4, 4] at s: the rotation of the segment's start times Rodrigues' exp of
+        its rotation vector times the fraction, the position linear. Two compiled passes
+        around numpy's own sin and cos, with the arithmetic of the numpy gathers, _exp_batch
+        and the einsum they replace (tests: bit-identical)."""
+        if len(self.s) < 2:
+            raise IndexError("a path of one sample has no segment to interpolate")
+        q = np.ascontiguousarray(np.atleast_1d(np.asarray(s_query, float)))
+        i, u, v, angle = _pose_steps(self.s, self._seg, self._seg_ok, self._omega, q)
+        return _poses_from_steps(self.rotations, self.positions, self._dpos, i, u, v, angle, np.sin(angle), np.cos(angle))
 
     def point_at(self, s_value: float) -> int:
         if self.point_index is None:
@@ -470,24 +474,48 @@ class BodyModel:
     """
 
     def __init__(self, points: np.ndarray, normals: np.ndarray, reach_m: float = 0.15):
-        from scipy.spatial import cKDTree
-
-        self.points = np.asarray(points, float)
-        self.normals = np.asarray(normals, float)
+        self.points = np.ascontiguousarray(points, float)
+        self.normals = np.ascontiguousarray(normals, float)
         self.reach_m = reach_m
-        self._tree = cKDTree(self.points) if len(self.points) else None
+        # the compiled search's own kd-tree (finite [N, 3] points only; else the reference does it all)
+        ok = (self.points.ndim == 2 and self.points.shape[1] == 3 and len(self.points) > 0
+              and self.normals.shape == self.points.shape and bool(np.isfinite(self.points).all()))
+        self._kd = _kd_build(self.points, _KD_LEAF_SIZE) if ok else None
+        self._tree = None  # scipy's cKDTree, the reference: built when first asked (bad points: now, and it says why)
+        if not ok and len(self.points):
+            self._reference_tree()
 
     def clearance(self, p: np.ndarray) -> np.ndarray:
-        p = np.atleast_2d(p)
-        if self._tree is None:
+        """Heights [N] of points p [N, 3] (or one [3]). One compiled pass (:func:`_kd_clearance`:
+        an exact nearest-point search with cKDTree's distance arithmetic, then the reference's
+        dot product); a point whose nearest skin point is tied, or nearly, with another, or a
+        non-finite one, goes to :meth:`_clearance_reference`, so every height is the reference's."""
+        p = np.atleast_2d(np.asarray(p, float))
+        if not len(self.points):
             return np.full(len(p), np.inf)
+        if self._kd is None or p.ndim != 2 or p.shape[1] != 3:
+            return self._clearance_reference(p)
+        h, refer = _kd_clearance(self.points, self.normals, *self._kd, np.ascontiguousarray(p), float(self.reach_m))
+        if refer.any():
+            h[refer] = self._clearance_reference(p[refer])
+        return h
+
+    def _clearance_reference(self, p: np.ndarray) -> np.ndarray:
+        """clearance by scipy's cKDTree: the nearest skin point, the height along its normal."""
         # the bound prunes the search for points far from the skin (about 2.5x faster);
         # those come back with dist = inf and k = len(points)
-        dist, k = self._tree.query(p, distance_upper_bound=self.reach_m * (1 + 1e-9))
+        dist, k = self._reference_tree().query(p, distance_upper_bound=self.reach_m * (1 + 1e-9))
         near = dist <= self.reach_m
         k = np.where(near, k, 0)
         h = np.einsum("ij,ij->i", p - self.points[k], self.normals[k])
         return np.where(near, h, np.inf)
+
+    def _reference_tree(self):
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.points)
+        return self._tree
 
 
 def transfer_path(start: np.ndarray, end: np.ndarray, body: BodyModel | None, s: ToolPathSettings,
@@ -779,27 +807,33 @@ def _gauss_exponents(y, x):
 
 
 @numba.njit(cache=True)
-def _position_and_zaxis(s, seg, seg_ok, positions, dpos, z, dz, q):
-    """PosePath.position_and_zaxis_at: per query the segment (s clipped to the path, the last
-    segment closed), the linear position and z axis in it, z normalised."""
+def _segment_at(s, seg, seg_ok, v):
+    """PosePath._locate for one query v: (segment i, fraction u), v clipped to [0, s[-1]]
+    (NaN stays NaN and lands in the last segment), the last segment closed."""
     n = s.shape[0]
+    if v != v:
+        i = n - 2
+    else:
+        if v < 0.0:  # np.clip keeps -0.0
+            v = 0.0
+        elif v > s[n - 1]:
+            v = s[n - 1]
+        i = np.searchsorted(s, v, side="right") - 1
+        i = min(max(i, 0), n - 2)
+    u = (v - s[i]) / seg[i]
+    if not seg_ok[i]:
+        u = 0.0
+    return i, u
+
+
+@numba.njit(cache=True)
+def _position_and_zaxis(s, seg, seg_ok, positions, dpos, z, dz, q):
+    """PosePath.position_and_zaxis_at: per query the segment, the linear position and z axis
+    in it, z normalised."""
     pos = np.empty((q.shape[0], 3))
     zax = np.empty((q.shape[0], 3))
-    top = s[n - 1]
     for k in range(q.shape[0]):
-        v = q[k]
-        if v < 0.0:
-            v = 0.0
-        elif v > top:
-            v = top
-        if v != v:
-            i = n - 2
-        else:
-            i = np.searchsorted(s, v, side="right") - 1
-            i = min(max(i, 0), n - 2)
-        u = (v - s[i]) / seg[i]
-        if not seg_ok[i]:
-            u = 0.0
+        i, u = _segment_at(s, seg, seg_ok, q[k])
         for c in range(3):
             pos[k, c] = dpos[i, c] * u + positions[i, c]
         z0 = dz[i, 0] * u + z[i, 0]
@@ -810,3 +844,185 @@ def _position_and_zaxis(s, seg, seg_ok, positions, dpos, z, dz, q):
         zax[k, 1] = z1 / norm
         zax[k, 2] = z2 / norm
     return pos, zax
+
+
+@numba.njit(cache=True)
+def _pose_steps(s, seg, seg_ok, omega, q):
+    """PosePath.poses_at, first pass: per query its segment i, fraction u, the rotation vector
+    v = omega_i u and its length (np.linalg.norm's sum order); numpy takes sin and cos next."""
+    m = q.shape[0]
+    idx = np.empty(m, np.int64)
+    frac = np.empty(m)
+    v = np.empty((m, 3))
+    angle = np.empty(m)
+    for k in range(m):
+        i, u = _segment_at(s, seg, seg_ok, q[k])
+        idx[k] = i
+        frac[k] = u
+        for c in range(3):
+            v[k, c] = omega[i, c] * u
+        angle[k] = math.sqrt((v[k, 0] * v[k, 0] + v[k, 1] * v[k, 1]) + v[k, 2] * v[k, 2])
+    return idx, frac, v, angle
+
+
+@numba.njit(cache=True)
+def _poses_from_steps(rotations, positions, dpos, idx, frac, v, angle, sin_a, cos_a):
+    """PosePath.poses_at, second pass: _exp_batch's Rodrigues I + sin K + (1 - cos) K K (K K as
+    OpenBLAS's dgemm computes it, fused multiply-adds in k order), the segment start's rotation
+    times it (einsum's plain sums), the position p_i + u dp_i; [N, 4, 4]."""
+    m = idx.shape[0]
+    out = np.zeros((m, 4, 4))
+    kx = np.zeros((3, 3))
+    ex = np.empty((3, 3))
+    for k in range(m):
+        i = idx[k]
+        d = 1.0 if angle[k] < 1e-12 else angle[k]
+        k0, k1, k2 = v[k, 0] / d, v[k, 1] / d, v[k, 2] / d
+        kx[0, 1], kx[0, 2], kx[1, 2] = -k2, k1, -k0
+        kx[1, 0], kx[2, 0], kx[2, 1] = k2, -k1, k0
+        sa = sin_a[k]
+        ca = 1.0 - cos_a[k]
+        for r in range(3):
+            for c in range(3):
+                kk = _fma(kx[r, 2], kx[2, c], _fma(kx[r, 1], kx[1, c], _fma(kx[r, 0], kx[0, c], 0.0)))
+                ex[r, c] = ((1.0 if r == c else 0.0) + sa * kx[r, c]) + ca * kk
+        for r in range(3):
+            for c in range(3):
+                rot = rotations[i, r]
+                out[k, r, c] = ((0.0 + rot[0] * ex[0, c]) + rot[1] * ex[1, c]) + rot[2] * ex[2, c]
+            out[k, r, 3] = positions[i, r] + frac[k] * dpos[i, r]
+        out[k, 3, 3] = 1.0
+    return out
+
+
+# the compiled nearest-point search: leaves of a few points (336 skin points: ~ 6 levels)
+_KD_LEAF_SIZE = 8
+# squared distances this close to the nearest one (relative, absolute m^2) count as a tie:
+# far beyond the round-off of cKDTree's own pruning, so the reference decides every tie
+_TIE_REL, _TIE_ABS_M2 = 1e-9, 1e-15
+
+
+@numba.njit(cache=True)
+def _kd_build(points, leaf_size):
+    """A kd-tree over points [N >= 1, 3]: median splits on the widest axis of the node's
+    bounding box down to leaf_size points. Returns (order: point indices leaf by leaf, per node
+    start and stop in order, the two children (-1: a leaf), the box's lower and upper corners)."""
+    n = points.shape[0]
+    cap = 2 * n  # a split leaves both halves non-empty: at most 2n - 1 nodes
+    order = np.arange(n)
+    start = np.zeros(cap, np.int64)
+    stop = np.zeros(cap, np.int64)
+    left = np.full(cap, -1, np.int64)
+    right = np.full(cap, -1, np.int64)
+    lo = np.zeros((cap, 3))
+    hi = np.zeros((cap, 3))
+    todo = np.zeros(cap, np.int64)
+    stop[0] = n
+    count, top = 1, 1
+    while top > 0:
+        top -= 1
+        nd = todo[top]
+        a, b = start[nd], stop[nd]
+        for c in range(3):
+            lo[nd, c] = hi[nd, c] = points[order[a], c]
+            for t in range(a + 1, b):
+                x = points[order[t], c]
+                lo[nd, c] = min(lo[nd, c], x)
+                hi[nd, c] = max(hi[nd, c], x)
+        if b - a <= leaf_size:
+            continue
+        axis = 0
+        for c in range(1, 3):
+            if hi[nd, c] - lo[nd, c] > hi[nd, axis] - lo[nd, axis]:
+                axis = c
+        part = order[a:b].copy()
+        keys = np.empty(b - a)
+        for t in range(b - a):
+            keys[t] = points[part[t], axis]
+        order[a:b] = part[np.argsort(keys)]
+        mid = (a + b) // 2
+        left[nd], right[nd] = count, count + 1
+        start[count], stop[count], start[count + 1], stop[count + 1] = a, mid, mid, b
+        todo[top], todo[top + 1] = count, count + 1
+        top += 2
+        count += 2
+    return order, start[:count], stop[:count], left[:count], right[:count], lo[:count], hi[:count]
+
+
+@numba.njit(cache=True)
+def _box_gap2(q0, q1, q2, lo, hi, nd):
+    """Squared distance from q to node nd's box, summed like the point distances: never more
+    than the computed distance of any point in the box (rounding is monotonic)."""
+    e0 = lo[nd, 0] - q0 if q0 < lo[nd, 0] else (q0 - hi[nd, 0] if q0 > hi[nd, 0] else 0.0)
+    e1 = lo[nd, 1] - q1 if q1 < lo[nd, 1] else (q1 - hi[nd, 1] if q1 > hi[nd, 1] else 0.0)
+    e2 = lo[nd, 2] - q2 if q2 < lo[nd, 2] else (q2 - hi[nd, 2] if q2 > hi[nd, 2] else 0.0)
+    return (e0 * e0 + e1 * e1) + e2 * e2
+
+
+@numba.njit(cache=True)
+def _kd_clearance(points, normals, order, start, stop, left, right, lo, hi, p, reach):
+    """BodyModel.clearance over the kd-tree of _kd_build: per query the nearest skin point by
+    cKDTree's squared distance ((d0^2 + d1^2) + d2^2), inf if sqrt of it exceeds reach, else
+    the height einsum("ij,ij->i", p - x, n) gives (its sum order). Returns (heights, refer):
+    refer marks a non-finite query or one whose nearest point is tied (within _TIE_REL,
+    _TIE_ABS_M2) with another, for the reference to decide. Each query starts from the previous
+    one's nearest point (queries come along paths): a tight bound from the first step."""
+    m = p.shape[0]
+    h = np.empty(m)
+    refer = np.zeros(m, np.bool_)
+    cap = reach * reach * (1.0 + 1e-9)  # above any squared distance whose sqrt is <= reach
+    cap += cap * _TIE_REL + _TIE_ABS_M2  # and room for its ties
+    stack = np.empty(start.shape[0], np.int64)
+    gaps = np.empty(start.shape[0])
+    prev = -1
+    for k in range(m):
+        q0, q1, q2 = p[k, 0], p[k, 1], p[k, 2]
+        if not (math.isfinite(q0) and math.isfinite(q1) and math.isfinite(q2)):
+            refer[k] = True
+            h[k] = math.nan
+            continue
+        best, bi, second = math.inf, -1, math.inf
+        if prev >= 0:
+            d0, d1, d2 = q0 - points[prev, 0], q1 - points[prev, 1], q2 - points[prev, 2]
+            best, bi = (d0 * d0 + d1 * d1) + d2 * d2, prev
+        thr = min(cap, best + (best * _TIE_REL + _TIE_ABS_M2))
+        stack[0], gaps[0], top = 0, _box_gap2(q0, q1, q2, lo, hi, 0), 1
+        while top > 0:
+            top -= 1
+            nd = stack[top]
+            if gaps[top] > thr:
+                continue
+            if left[nd] < 0:
+                for t in range(start[nd], stop[nd]):
+                    j = order[t]
+                    if j == bi:
+                        continue
+                    d0, d1, d2 = q0 - points[j, 0], q1 - points[j, 1], q2 - points[j, 2]
+                    d = (d0 * d0 + d1 * d1) + d2 * d2
+                    if d < best:
+                        second, best, bi = best, d, j
+                        thr = min(thr, best + (best * _TIE_REL + _TIE_ABS_M2))
+                    elif d < second:
+                        second = d
+                continue
+            a, b = left[nd], right[nd]
+            ga, gb = _box_gap2(q0, q1, q2, lo, hi, a), _box_gap2(q0, q1, q2, lo, hi, b)
+            if ga > gb:  # the nearer child on top, searched first
+                a, b, ga, gb = b, a, gb, ga
+            if gb <= thr:
+                stack[top], gaps[top] = b, gb
+                top += 1
+            if ga <= thr:
+                stack[top], gaps[top] = a, ga
+                top += 1
+        prev = bi
+        if bi < 0 or not math.sqrt(best) <= reach:
+            h[k] = math.inf
+            continue
+        if second <= best + (best * _TIE_REL + _TIE_ABS_M2):
+            refer[k] = True
+        t0 = (q0 - points[bi, 0]) * normals[bi, 0]
+        t1 = (q1 - points[bi, 1]) * normals[bi, 1]
+        t2 = (q2 - points[bi, 2]) * normals[bi, 2]
+        h[k] = (((0.0 + t0) + t2) + ((0.0 + t1) + 0.0)) + 0.0  # einsum's two-lane sum, zeros as it adds them
+    return h, refer

@@ -200,3 +200,151 @@ def test_stroke_twist_is_the_sum_of_relative_rotations():
     assert g.twist_rad == float(np.sum(rotvec_log_batch(rel)[:, 2]))
     # the tool turns with the arc, 3 rad about +z, which is about its own axis (-normal) backwards
     assert g.twist_rad == pytest.approx(-3.0, abs=0.1)
+
+
+def _poses_reference(path, s_query):
+    """The numpy gathers, _exp_batch and einsum PosePath.poses_at used before its compiled passes."""
+    i, u = path._locate(np.atleast_1d(s_query))
+    out = np.zeros((len(i), 4, 4))
+    out[:, :3, :3] = np.einsum("nij,njk->nik", path.rotations.take(i, axis=0),
+                               tp._exp_batch(path._omega.take(i, axis=0) * u[:, None]))
+    out[:, :3, 3] = path.positions.take(i, axis=0) + u[:, None] * path._dpos.take(i, axis=0)
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def test_poses_at_is_the_numpy_reference():
+    rng = np.random.default_rng(8)
+    for k in range(40):
+        m = int(rng.integers(2, 150))
+        path = _random_path(rng, m, repeat_s=k % 3 == 0)  # rotations far apart: any angle up to pi
+        if k % 4 == 1:  # runs of one rotation: zero rotation vectors (the small-angle branch)
+            rots = path.rotations.copy()
+            rots[1::2] = rots[::2][: len(rots[1::2])]
+            path = tp.PosePath(path.s, path.positions, rots)
+        q = np.concatenate([rng.uniform(-0.01, path.length + 0.01, 300), path.s, [0.0, -0.0, path.length, np.nan]])
+        got = path.poses_at(q)
+        assert got.shape == (len(q), 4, 4)
+        assert np.array_equal(got, _poses_reference(path, q), equal_nan=True)
+        # and it is the plain lookups
+        np.testing.assert_allclose(got[:-1, :3, :3], path.rotations_at(q[:-1]), atol=1e-14)
+        np.testing.assert_allclose(got[:-1, :3, 3], path.positions_at(q[:-1]), atol=1e-15)
+    # a scalar query, a line along the normal (one rotation throughout), a tiny turn
+    assert path.poses_at(0.3 * path.length).shape == (1, 4, 4)
+    assert np.array_equal(path.poses_at(0.3 * path.length), _poses_reference(path, 0.3 * path.length))
+    rot = tp.tool_frames(rng.normal(size=(1, 3)), rng.normal(size=(1, 3)), "test")[0]
+    line = tp._normal_line(rng.normal(size=3), -rot[:, 2], rot, 0.05, -0.01, 3, tp.ToolPathSettings(), "descend")
+    q = np.linspace(-0.01, line.length + 0.01, 77)
+    assert np.array_equal(line.poses_at(q), _poses_reference(line, q))
+    tiny = np.stack([rot, rot @ tp._exp_batch(np.array([[1e-13, 0.0, 2e-13]]))[0], rot])
+    path = tp.PosePath([0.0, 1e-3, 2e-3], rng.normal(size=(3, 3)), tiny)
+    q = np.linspace(0.0, 2e-3, 31)
+    assert np.array_equal(path.poses_at(q), _poses_reference(path, q))
+
+
+def test_poses_at_refuses_a_path_of_one_sample():
+    path = tp.PosePath([0.0], np.zeros((1, 3)), np.eye(3)[None])
+    with pytest.raises(IndexError):
+        path.poses_at([0.0])
+
+
+def _body_points(rng, n, kind):
+    """Skin points [n, 3] and unit normals: a curved back, a cloud, or a lattice (exact ties)."""
+    if kind == "back":
+        xy = rng.uniform([0.3, -0.12], [0.72, 0.12], size=(n, 2))
+        pts = np.column_stack([xy, 0.95 + 0.3 * (xy[:, 1] ** 2) + 0.05 * np.sin(4 * xy[:, 0])])
+    elif kind == "cloud":
+        pts = rng.normal(scale=0.1, size=(n, 3))
+    else:  # points on a grid of 2^-6 m: many queries equally far from two or more points
+        pts = rng.integers(-8, 8, size=(n, 3)) / 64.0
+        pts[:, 2] = 0.0
+    nrm = rng.normal(size=(n, 3)) + [0.0, 0.0, 3.0]
+    return pts, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("kind", ["back", "cloud", "lattice"])
+def test_clearance_is_the_kdtree_reference(kind):
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng({"back": 20, "cloud": 21, "lattice": 22}[kind])
+    referred = 0
+    for k in range(12):
+        n = int(rng.integers(1, 400))
+        pts, nrm = _body_points(rng, n, kind)
+        if k % 3 == 0 and n > 2:  # repeated skin points (two strokes through one point), other normals
+            pts[: n // 3] = pts[n - n // 3:]
+        body = tp.BodyModel(pts, nrm)
+        # a path through and over the body and far from it, points on the skin points, around reach
+        t = np.linspace(0.0, 1.0, 300)[:, None]
+        a, b = pts[rng.integers(n)] + rng.normal(scale=0.1, size=3), pts[rng.integers(n)] + rng.normal(scale=0.1, size=3)
+        direction = rng.normal(size=(50, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        q = np.concatenate([a + t * (b - a), rng.normal(scale=0.3, size=(300, 3)) + pts.mean(0),
+                            pts[rng.integers(n, size=20)], pts[rng.integers(n, size=50)] + body.reach_m * direction])
+        if kind == "lattice":
+            q = np.concatenate([q, (rng.integers(-17, 17, size=(300, 3)) / 128.0) * [1.0, 1.0, 0.5]])
+        h, refer = tp._kd_clearance(body.points, body.normals, *body._kd, np.ascontiguousarray(q), body.reach_m)
+        ref = body._clearance_reference(q)
+        got = body.clearance(q)
+        assert np.array_equal(got, ref)
+        # where the compiled pass answers alone, it is the reference; and it is the nearest point's
+        assert np.array_equal(h[~refer], ref[~refer])
+        dist, j = cKDTree(pts).query(q[~refer])
+        near = dist <= body.reach_m
+        assert np.array_equal(np.isfinite(h[~refer]), near)
+        assert np.array_equal(h[~refer][near], np.einsum("ij,ij->i", q[~refer][near] - pts[j[near]], nrm[j[near]]))
+        if k % 3 == 0 and n > 2 or kind == "lattice":
+            referred += int(refer.sum())
+        else:  # random points in general position: no ties, the compiled pass answers alone
+            assert not refer.any()
+    assert referred > 100  # repeated skin points and the lattice: ties, the reference answers
+
+
+def test_clearance_ties_go_to_the_reference():
+    pts = np.array([[0.0, 0.0, 0.0], [0.02, 0.0, 0.0], [0.02, 0.0, 0.0]])
+    nrm = np.array([[0.0, 0.0, 1.0], [0.0, 0.6, 0.8], [0.6, 0.0, 0.8]])
+    body = tp.BodyModel(pts, nrm)
+    q = np.array([[0.01, 0.0, 0.05],   # equally far from points 0 and 1
+                  [0.03, 0.0, 0.01],   # on the repeated point's side: 1 and 2 tie exactly
+                  [0.0, 0.0, 0.05],    # point 0 alone
+                  [0.01, 0.0, 0.05 + 1e-12]])
+    h, refer = tp._kd_clearance(body.points, body.normals, *body._kd, q, body.reach_m)
+    assert refer.tolist() == [True, True, False, True]
+    assert np.array_equal(body.clearance(q), body._clearance_reference(q))
+    assert body.clearance(q)[2] == 0.05
+
+
+def test_clearance_edge_cases():
+    body = tp.BodyModel(np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]))
+    reach = body.reach_m
+    q = np.array([[0.0, 0.0, reach], [0.0, 0.0, np.nextafter(reach, 1.0)], [0.0, 0.0, -reach], [0.0, 0.0, 0.0],
+                  [1e300, 0.0, 0.0]])
+    got = body.clearance(q)
+    assert np.array_equal(got, body._clearance_reference(q))
+    assert got.tolist() == [reach, np.inf, -reach, 0.0, np.inf]
+    for bad in (np.nan, np.inf):  # a non-finite point: the reference's error (scipy's)
+        with pytest.raises(ValueError, match="finite"):
+            body.clearance(np.vstack([q, [0.0, bad, 0.0]]))
+    # one point [3], a strided view, integers: as the reference takes them
+    assert np.array_equal(body.clearance(np.array([0.0, 0.0, 0.1])), [0.1])
+    view = np.zeros((4, 4, 4))
+    view[:, 2, 3] = [0.01, 0.05, 0.2, 0.1]
+    assert np.array_equal(body.clearance(view[:, :3, 3]), [0.01, 0.05, np.inf, 0.1])
+    assert np.array_equal(body.clearance(np.array([[0, 0, 0]])), [0.0])
+    assert np.array_equal(body.clearance(np.zeros((0, 3))), np.zeros(0))
+    assert np.array_equal(tp.BodyModel(np.zeros((0, 3)), np.zeros((0, 3))).clearance(np.ones((2, 3))), [np.inf, np.inf])
+
+
+def test_kd_tree_holds_every_point_once_inside_its_boxes():
+    rng = np.random.default_rng(23)
+    for n in (1, 2, 7, 8, 9, 100, 337):
+        pts = rng.normal(size=(n, 3))
+        order, start, stop, left, right, lo, hi = tp._kd_build(pts, tp._KD_LEAF_SIZE)
+        assert sorted(order.tolist()) == list(range(n))
+        leaves = np.flatnonzero(left < 0)
+        assert sum(stop[leaves] - start[leaves]) == n and (stop[leaves] - start[leaves]).max() <= tp._KD_LEAF_SIZE
+        for nd in range(len(start)):
+            inside = pts[order[start[nd]:stop[nd]]]
+            assert np.array_equal(inside.min(0), lo[nd]) and np.array_equal(inside.max(0), hi[nd])
+            if left[nd] >= 0:
+                assert start[left[nd]] == start[nd] and stop[left[nd]] == start[right[nd]] and stop[right[nd]] == stop[nd]
