@@ -28,6 +28,16 @@ def _noisy_stroke(rng, n, noise_m):
     return pts, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
 
 
+
+def _same_to_roundoff(got, want):
+    """Equal up to a few ulp: the references here run through BLAS/LAPACK (einsum, dgtsv),
+    whose summation order and fused multiply-adds depend on the CPU; on x86-64 with FMA the
+    compiled passes match them bit for bit (the planned example stays identical)."""
+    got, want = np.asarray(got), np.asarray(want)
+    assert got.shape == want.shape
+    scale = np.nanmax(np.abs(want)) if np.isfinite(want).any() else 1.0
+    np.testing.assert_allclose(got, want, rtol=0, atol=8 * np.finfo(float).eps * max(scale, 1.0), equal_nan=True)
+
 def test_penta_solve_is_lapack_dpbsv():
     rng = np.random.default_rng(0)
     for _ in range(200):
@@ -129,7 +139,7 @@ def test_spline_kernel_is_scipys_cubic_spline():
         y = np.cumsum(rng.normal(size=(n, 3)), axis=0) * 0.01
         # inside, the knots themselves, both ends and beyond them (extrapolation)
         u = np.sort(np.concatenate([rng.uniform(-0.01, x[-1] + 0.01, 50), x, np.linspace(0.0, x[-1], 200)]))
-        assert np.array_equal(tp._spline_at(x, y, u), CubicSpline(x, y, axis=0)(u))
+        _same_to_roundoff(tp._spline_at(x, y, u), CubicSpline(x, y, axis=0)(u))
 
 
 def _local_linear_weights_reference(x_out, x_in, sigma):
@@ -225,21 +235,21 @@ def test_poses_at_is_the_numpy_reference():
         q = np.concatenate([rng.uniform(-0.01, path.length + 0.01, 300), path.s, [0.0, -0.0, path.length, np.nan]])
         got = path.poses_at(q)
         assert got.shape == (len(q), 4, 4)
-        assert np.array_equal(got, _poses_reference(path, q), equal_nan=True)
+        _same_to_roundoff(got, _poses_reference(path, q))
         # and it is the plain lookups
         np.testing.assert_allclose(got[:-1, :3, :3], path.rotations_at(q[:-1]), atol=1e-14)
         np.testing.assert_allclose(got[:-1, :3, 3], path.positions_at(q[:-1]), atol=1e-15)
     # a scalar query, a line along the normal (one rotation throughout), a tiny turn
     assert path.poses_at(0.3 * path.length).shape == (1, 4, 4)
-    assert np.array_equal(path.poses_at(0.3 * path.length), _poses_reference(path, 0.3 * path.length))
+    _same_to_roundoff(path.poses_at(0.3 * path.length), _poses_reference(path, 0.3 * path.length))
     rot = tp.tool_frames(rng.normal(size=(1, 3)), rng.normal(size=(1, 3)), "test")[0]
     line = tp._normal_line(rng.normal(size=3), -rot[:, 2], rot, 0.05, -0.01, 3, tp.ToolPathSettings(), "descend")
     q = np.linspace(-0.01, line.length + 0.01, 77)
-    assert np.array_equal(line.poses_at(q), _poses_reference(line, q))
+    _same_to_roundoff(line.poses_at(q), _poses_reference(line, q))
     tiny = np.stack([rot, rot @ tp._exp_batch(np.array([[1e-13, 0.0, 2e-13]]))[0], rot])
     path = tp.PosePath([0.0, 1e-3, 2e-3], rng.normal(size=(3, 3)), tiny)
     q = np.linspace(0.0, 2e-3, 31)
-    assert np.array_equal(path.poses_at(q), _poses_reference(path, q))
+    _same_to_roundoff(path.poses_at(q), _poses_reference(path, q))
 
 
 def test_poses_at_refuses_a_path_of_one_sample():
