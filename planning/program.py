@@ -53,7 +53,8 @@ from planning.path_sampling import sample_joint_path
 from planning.plan import Plan
 from planning.robot import ARM_COLUMNS, ARMS, RobotModel
 from planning.timing import DT_S, Sampled, path_profile, point_to_point
-from planning.tool_path import BodyModel, PosePath, StrokeGeometry, ToolPathSettings, stroke_geometry, transfer_path
+from planning.tool_path import (BodyModel, PosePath, StrokeGeometry, ToolPathSettings, not_a_knot_coefficients,
+                                 stroke_geometry, transfer_path)
 from planning.trajectory import PHASE_CODE, Trajectory, column_extrema
 
 ARM_CODE = {"left": 0, "right": 1}
@@ -259,7 +260,7 @@ class JointSpline:
     def through(cls, sig: np.ndarray, knots: np.ndarray) -> JointSpline:
         """The not-a-knot cubic spline through the IK knots [k, 13] at ``sig``."""
         moving = np.flatnonzero(np.ptp(knots, axis=0) > 0)
-        c = CubicSpline(sig, knots[:, moving], axis=0).c if len(moving) else np.zeros((4, len(sig) - 1, 0))
+        c = not_a_knot_coefficients(sig, knots[:, moving]) if len(moving) else np.zeros((4, len(sig) - 1, 0))
         return cls(np.asarray(sig, float), c, knots[0].copy(), moving)
 
     @classmethod

@@ -701,11 +701,11 @@ def _whittaker_step(points, normals, d0, d1, lam, tol2, depth_tol, cap_along, ca
 
 
 @numba.njit(cache=True)
-def _not_a_knot_spline_at(x, y, u):
-    """scipy.interpolate.CubicSpline(x, y, axis=0) at u, n >= 4 knots: the slopes from the
-    tridiagonal not-a-knot system by LAPACK dgtsv (partial pivoting), the Hermite
-    coefficients, PPoly's evaluation (sum of c_k t^k, half-open intervals, the last closed).
-    Returns (values [len(u), d], info), info > 0 for a singular system."""
+def _not_a_knot_slopes(x, y):
+    """The slopes at the knots of scipy.interpolate.CubicSpline(x, y, axis=0), n >= 4 knots:
+    the tridiagonal not-a-knot system solved as LAPACK dgtsv does (partial pivoting).
+    Returns (dx [n - 1], secant slopes [n - 1, d], knot slopes [n, d], info), info > 0 for a
+    singular system."""
     n = x.shape[0]
     m = y.shape[1]
     dx = np.empty(n - 1)
@@ -739,7 +739,7 @@ def _not_a_knot_spline_at(x, y, u):
     for i in range(n - 1):
         if abs(d[i]) >= abs(dl[i]):
             if d[i] == 0.0:
-                return np.empty((0, m)), i + 1
+                return dx, slope, b, i + 1
             fact = dl[i] / d[i]
             d[i + 1] = d[i + 1] - fact * du[i]
             for k in range(m):
@@ -760,12 +760,61 @@ def _not_a_knot_spline_at(x, y, u):
                 b[i, k] = b[i + 1, k]
                 b[i + 1, k] = temp - fact * b[i + 1, k]
     if d[n - 1] == 0.0:
-        return np.empty((0, m)), n
+        return dx, slope, b, n
     for k in range(m):
         b[n - 1, k] = b[n - 1, k] / d[n - 1]
         b[n - 2, k] = (b[n - 2, k] - du[n - 2] * b[n - 1, k]) / d[n - 2]
         for i in range(n - 3, -1, -1):
             b[i, k] = (b[i, k] - du[i] * b[i + 1, k] - dl[i] * b[i + 2, k]) / d[i]
+    return dx, slope, b, 0
+
+
+@numba.njit(cache=True)
+def _not_a_knot_coefficients(x, y):
+    """scipy's CubicSpline(x, y, axis=0).c [4, n - 1, d] (PPoly layout), n >= 4 knots, with
+    its arithmetic: t = (s_j + s_j+1 - 2 m_j) / dx_j, then t / dx_j, (m_j - s_j) / dx_j - t,
+    s_j, y_j. Returns (c, info), info > 0 for a singular system."""
+    dx, slope, b, info = _not_a_knot_slopes(x, y)
+    n = x.shape[0]
+    m = y.shape[1]
+    c = np.empty((4, n - 1, m))
+    if info != 0:
+        return c, info
+    for j in range(n - 1):
+        for k in range(m):
+            tt = (b[j, k] + b[j + 1, k] - 2 * slope[j, k]) / dx[j]
+            c[0, j, k] = tt / dx[j]
+            c[1, j, k] = (slope[j, k] - b[j, k]) / dx[j] - tt
+            c[2, j, k] = b[j, k]
+            c[3, j, k] = y[j, k]
+    return c, 0
+
+
+def not_a_knot_coefficients(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``scipy.interpolate.CubicSpline(x, y, axis=0).c``: for 4 knots or more one compiled
+    pass with scipy's arithmetic (tests: the same to round-off, on x86-64 with FMA the same
+    bits), else scipy itself."""
+    x = np.ascontiguousarray(x, float)
+    if len(x) >= 4 and np.all(x[1:] > x[:-1]):  # else scipy, and its own error for bad knots
+        c, info = _not_a_knot_coefficients(x, np.ascontiguousarray(y, float))
+        if info == 0:
+            return c
+    from scipy.interpolate import CubicSpline
+
+    return CubicSpline(x, y, axis=0).c
+
+
+@numba.njit(cache=True)
+def _not_a_knot_spline_at(x, y, u):
+    """scipy.interpolate.CubicSpline(x, y, axis=0) at u, n >= 4 knots: the slopes of
+    :func:`_not_a_knot_slopes`, the Hermite coefficients, PPoly's evaluation (sum of c_k t^k,
+    half-open intervals, the last closed). Returns (values [len(u), d], info), info > 0 for a
+    singular system."""
+    n = x.shape[0]
+    m = y.shape[1]
+    dx, slope, b, info = _not_a_knot_slopes(x, y)
+    if info != 0:
+        return np.empty((0, m)), info
     out = np.empty((u.shape[0], m))
     j = 0
     for q in range(u.shape[0]):

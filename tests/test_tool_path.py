@@ -142,6 +142,20 @@ def test_spline_kernel_is_scipys_cubic_spline():
         _same_to_roundoff(tp._spline_at(x, y, u), CubicSpline(x, y, axis=0)(u))
 
 
+
+def test_not_a_knot_coefficients_are_scipys():
+    """The coefficients JointSpline.through takes: scipy's, from 2 knots up (below 4 scipy
+    itself), and scipy's own error for knots out of order."""
+    rng = np.random.default_rng(5)
+    for _ in range(150):
+        n = int(rng.integers(2, 80))
+        x = np.concatenate([[0.0], np.cumsum(rng.uniform(1e-4, 2e-2, n - 1))])
+        y = np.cumsum(rng.normal(size=(n, int(rng.integers(1, 8)))), axis=0) * 0.05
+        got = tp.not_a_knot_coefficients(x, y)
+        _same_to_roundoff(got, CubicSpline(x, y, axis=0).c)
+    with pytest.raises(ValueError):
+        tp.not_a_knot_coefficients(np.array([0.0, 0.2, 0.1, 0.3, 0.4]), np.zeros((5, 2)))
+
 def _local_linear_weights_reference(x_out, x_in, sigma):
     c = 0.5 * (x_in[0] + x_in[-1])
     w = np.subtract.outer((x_out - c) / sigma, (x_in - c) / sigma)
