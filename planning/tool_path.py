@@ -36,7 +36,7 @@ from numba import types
 from numba.extending import intrinsic
 
 from planning import PlanningError
-from planning.kinematics import rotvec_exp, rotvec_log, rotvec_log_batch
+from planning.kinematics import axis_rotations, rotvec_exp, rotvec_log, rotvec_log_batch
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
@@ -576,10 +576,11 @@ def _swing_twist(r0, r1, turns, u):
     swing = rotvec_exp(ang * swing_axis)
     twist_m = swing.T @ rel  # a pure rotation about z
     phi = math.atan2(twist_m[1, 0], twist_m[0, 0]) + 2 * math.pi * turns
-    out = np.empty((len(u), 3, 3))
-    for k, uk in enumerate(u):
-        out[k] = r0 @ rotvec_exp(uk * ang * swing_axis) @ rotvec_exp(np.array([0.0, 0.0, uk * phi]))
-    return out
+    u = np.asarray(u, float)
+    # r0 @ exp(u ang axis) @ Rz(u phi) for every u at once (Rodrigues about the two fixed axes)
+    swings = axis_rotations(swing_axis, u * ang)
+    twists = axis_rotations(np.array([0.0, 0.0, 1.0]), u * phi)
+    return np.einsum("ij,njk,nkl->nil", r0, swings, twists, optimize=True)
 
 
 # ---------------------------------------------------------------- compiled kernels

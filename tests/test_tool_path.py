@@ -372,3 +372,26 @@ def test_kd_tree_holds_every_point_once_inside_its_boxes():
             assert np.array_equal(inside.min(0), lo[nd]) and np.array_equal(inside.max(0), hi[nd])
             if left[nd] >= 0:
                 assert start[left[nd]] == start[nd] and stop[left[nd]] == start[right[nd]] and stop[right[nd]] == stop[nd]
+
+
+def test_swing_and_twist_rotations_are_the_per_sample_products():
+    """The transfer's rotations with whole wrist turns: all samples at once equal the product
+    r0 exp(u ang axis) Rz(u phi) per sample, start at r0 and end at r1."""
+    from planning.kinematics import rpy_matrix, rotvec_exp
+
+    rng = np.random.default_rng(9)
+    for turns in (0, 1, -1, 2):
+        r0, r1 = rpy_matrix(rng.uniform(-3, 3, 3)), rpy_matrix(rng.uniform(-3, 3, 3))
+        u = np.linspace(0.0, 1.0, 57)
+        got = tp._swing_twist(r0, r1, turns, u)
+        rel = r0.T @ r1
+        axis = np.cross([0.0, 0.0, 1.0], rel[:, 2])
+        ang = math.atan2(np.linalg.norm(axis), rel[2, 2])
+        axis = axis / np.linalg.norm(axis)
+        twist = rotvec_exp(ang * axis).T @ rel
+        phi = math.atan2(twist[1, 0], twist[0, 0]) + 2 * math.pi * turns
+        for k, uk in enumerate(u):
+            want = r0 @ rotvec_exp(uk * ang * axis) @ rotvec_exp(np.array([0.0, 0.0, uk * phi]))
+            np.testing.assert_allclose(got[k], want, atol=1e-14)
+        np.testing.assert_allclose(got[0], r0, atol=1e-15)
+        np.testing.assert_allclose(got[-1], r1, atol=1e-12)
