@@ -969,7 +969,7 @@ def _join(b: _Builder, prev: _Task | None, task: _Task, label: str, body: BodyMo
         target = b.q.copy()
         for arm in leaving:
             target[ARM_COLUMNS[arm]] = home[ARM_COLUMNS[arm]]
-        b.move(target, "transfer", f"{label}: the {' and '.join(leaving)} arm going home", body)
+        _go_home(b, leaving, target, f"{label}: the {' and '.join(leaving)} arm going home", body)
     if staying:
         paths = {}
         for arm in staying:
@@ -985,6 +985,39 @@ def _join(b: _Builder, prev: _Task | None, task: _Task, label: str, body: BodyMo
             q_arm = _turned(robot, arm, b.approach_config(arm, task, label, home.copy()), turns)
             target[ARM_COLUMNS[arm]] = q_arm[ARM_COLUMNS[arm]]
         b.move(target, "transfer", f"{label}: approach", body)
+
+
+def _go_home(b: _Builder, arms: list[str], target: np.ndarray, where: str, body: BodyModel) -> None:
+    """Arms that leave go home point-to-point (:meth:`_Builder.move`). If that swing passes
+    too close to the body even with the torso raised (a person high up or near the arms'
+    base), the tools first go in the air to their home poses as a transfer does (never lower
+    than where they start, up to the approach offset), or else back off along their tool axes,
+    straight away from the skin, by 1, 2 or 3 more ``approach_offset_mm``; then the arms swing
+    home from there. Refused with the plain swing's reason if none keeps clear."""
+    try:
+        b.move(target, "transfer", where, body)
+        return
+    except PlanningError as e:
+        first = e
+    mark = len(b.phases)
+    poses = dict(zip(ARMS, b.robot.fk(b.q)))
+    home_poses = dict(zip(ARMS, b.robot.fk(target)))
+    ways = [({a: transfer_path(poses[a], home_poses[a], body, b.tps) for a in arms}, b.air_speed, "over the body")]
+    ways += [({a: _line_along_tool(poses[a], k * b.cfg.approach_offset_mm * 1e-3, 1e-3, away=True) for a in arms},
+              b.descend_speed, "backing off") for k in (1, 2, 3)]
+    for paths, speed, how in ways:
+        try:
+            first_leg = path_phase(b.robot, b.cfg, b.lim, b.q, paths, speed, "transfer", f"{where}: {how}", clock=b.clock)
+            why = b._clear(first_leg, body)
+            if why is not None:
+                raise PlanningError(f"{where}: {how}: {why}")
+            first_leg.clearance_checked = True
+            b.add(first_leg)
+            b.move(target, "transfer", where, body)
+            return
+        except PlanningError:
+            del b.phases[mark:]
+    raise first
 
 
 def _start(robot: RobotModel, start_q) -> np.ndarray:

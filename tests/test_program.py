@@ -350,6 +350,21 @@ def assert_in_the_air_above_the_approach_offset(plan, traj, robot, mcfg):
         assert h.min() >= mcfg.approach_offset_mm * 1e-3 - 2e-3, (plan.frame, k, h.min())
 
 
+@pytest.mark.parametrize("height, hips", [(0.85, 0.07), (0.8, 0.07), (0.8, 0.13), (0.75, 0.1)])
+def test_an_arm_going_home_over_a_high_back_goes_in_the_air(robot, mcfg, height, hips):
+    """A back high up toward the arms (camera 0.75-0.85 m above it): an arm that leaves after a
+    stroke across the spine cannot swing home point-to-point, even with the torso raised, without
+    passing within centimetres of the skin; it goes in the air to its home pose first. Every
+    tool in the air still keeps the approach offset above the skin."""
+    back, bf = Back(hips=hips, shoulders=hips * 0.5), body_frame(height=height)
+    plan = Plan(frame=f"high back {height}", confidence=1.0, body_frame=bf,
+                strokes=[stroke_on(back, bf, n, k, xy, d) for n, k, xy, d in paper_strokes()])
+    traj = plan_motion(plan, robot, mcfg)
+    assert traj.check_limits() == []
+    assert_in_the_air_above_the_approach_offset(plan, traj, robot, mcfg)
+    np.testing.assert_allclose(traj.q[-1], robot.home_q, atol=1e-9)
+
+
 def test_start_configuration_is_honoured(robot, mcfg):
     plan = synthetic_plan(strokes=paper_strokes()[3:4])
     start = robot.home_q.copy()
