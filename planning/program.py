@@ -60,6 +60,9 @@ from planning.trajectory import PHASE_CODE, Trajectory, column_extrema
 ARM_CODE = {"left": 0, "right": 1}
 
 
+_TP = ToolPathSettings  # the tool path's defaults, written once (there)
+
+
 @dataclasses.dataclass(kw_only=True)
 class MotionConfig:
     """[motion] in config/default.toml; every field is documented there."""
@@ -67,19 +70,19 @@ class MotionConfig:
     stroke_speed_mm_s: float = 50.0
     stroke_acc_mm_s2: float = 250.0
     stroke_jerk_mm_s3: float = 2500.0
-    press_depth_mm: float = 10.0
-    approach_offset_mm: float = 50.0
-    normal_smoothing_mm: float = 15.0
-    heading_smoothing_mm: float = 20.0
-    max_tilt_rate_deg_per_mm: float = 0.4
-    max_normal_deviation_deg: float = 25.0
-    path_tolerance_mm: float = 0.3
-    depth_tolerance_mm: float = 1.0
+    press_depth_mm: float = _TP.press_depth_mm
+    approach_offset_mm: float = _TP.approach_offset_mm
+    normal_smoothing_mm: float = _TP.normal_smoothing_mm
+    heading_smoothing_mm: float = _TP.heading_smoothing_mm
+    max_tilt_rate_deg_per_mm: float = _TP.max_tilt_rate_deg_per_mm
+    max_normal_deviation_deg: float = _TP.max_normal_deviation_deg
+    path_tolerance_mm: float = _TP.path_tolerance_mm
+    depth_tolerance_mm: float = _TP.depth_tolerance_mm
     descend_speed_mm_s: float = 40.0
     air_speed_mm_s: float = 150.0
     air_acc_mm_s2: float = 600.0
     air_jerk_mm_s3: float = 6000.0
-    rotation_radius_mm: float = 100.0
+    rotation_radius_mm: float = _TP.rotation_radius_m * 1e3
     p2p_velocity_fraction: float = 0.5
     acceleration_fraction: float = 0.5
     jerk_fraction: float = 0.5
