@@ -364,6 +364,10 @@ class Execution:
             err = getattr(self.streamer, "error", None)
             waiting_for_stop = self._stopping and not self._retreat_planned
             if text or self._bridge_error or (err is not None and not waiting_for_stop):
+                if not text and not self._bridge_error and now - long_stall_end < fb_timeout_ms / 1000.0:
+                    # the stream ended during a long stall of this process: the bridge's own report of
+                    # it (its watchdog) is still in the feedback this process has yet to read
+                    continue
                 verdict = self._bridge_trouble(fb, text or self._bridge_error or f"setpoint streaming failed: {err}", reported=bool(text))
                 if verdict == "held":
                     break
