@@ -190,6 +190,23 @@ def daemon(tmp_path_factory):
     d.close()
 
 
+@pytest.fixture(autouse=True)
+def daemon_idle_after(request):
+    """After each test, the shared daemon back at rest (a retreat finished, a fault reset), so
+    that one failing test does not leave the next one refused in the wrong state."""
+    yield
+    if "daemon" not in request.fixturenames:
+        return
+    d = request.getfixturevalue("daemon")
+    if d.proc.poll() is not None:
+        return
+    try:
+        if d.wait_state("IDLE", "FAULT", "PLANNED", timeout_s=30.0) == "FAULT":
+            d.cmd("reset")
+    except Exception as e:  # the test's own outcome stands; the next test reports what is wrong
+        print(f"the daemon did not come to rest after the test: {e}")
+
+
 def test_full_session(daemon: DaemonProcess):
     d = daemon
     status = d.cmd("status")
