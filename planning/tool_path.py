@@ -282,20 +282,10 @@ def _smooth_positions(arc, points, normals, u, tol_m, depth_tol_m):
     n = len(points)
     if n < 5 or (tol_m <= 0 and depth_tol_m <= 0):
         return _spline_at(arc, points, u), 0.0
-    d0 = np.full(n, 6.0)
-    d0[[0, -1]] = 1.0
-    d0[[1, -2]] = 5.0
-    d1 = np.full(n - 1, -4.0)
-    d1[[0, -1]] = -2.0
-    tangent = np.gradient(points, arc, axis=0)
-    side = np.cross(tangent, normals)
-    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
-    d4 = np.diff(points, 4, axis=0)
-    noise_along = 1.4826 * float(np.median(np.abs(np.sum(d4 * normals[2:-2], axis=1)))) / math.sqrt(70.0)
-    noise_across = 1.4826 * float(np.median(np.abs(np.sum(d4 * side[2:-2], axis=1)))) / math.sqrt(70.0)
+    d0, d1 = _second_difference_band(n)
+    caps = _smoothing_caps(arc, points, normals, tol_m, depth_tol_m)
     points = np.ascontiguousarray(points)
     normals = np.ascontiguousarray(normals)
-    caps = (tol_m**2, depth_tol_m, n * noise_along**2, n * noise_across**2)
 
     def smooth(lam):
         x, verdict = _whittaker_step(points, normals, d0, d1, lam, *caps)
@@ -319,6 +309,31 @@ def _smooth_positions(arc, points, normals, u, tol_m, depth_tol_m):
     if best is None:
         return _spline_at(arc, points, u), 0.0
     return _spline_at(arc, best, u), _whittaker_deviation(points, normals, best)
+
+
+def _second_difference_band(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The diagonal [n] and first off-diagonal [n - 1] of D^T D, D the second difference of n
+    samples (its second off-diagonal is all ones)."""
+    d0 = np.full(n, 6.0)
+    d0[[0, -1]] = 1.0
+    d0[[1, -2]] = 5.0
+    d1 = np.full(n - 1, -4.0)
+    d1[[0, -1]] = -2.0
+    return d0, d1
+
+
+def _smoothing_caps(arc, points, normals, tol_m, depth_tol_m) -> tuple[float, float, float, float]:
+    """What a trial smoothing must keep: (max across^2, max |along|, sum along^2, sum
+    across^2), the last two n times the depth noise along the normal and across it, each
+    from the fourth differences of the points (MAD / sqrt(70), robust to the shape)."""
+    n = len(points)
+    tangent = np.gradient(points, arc, axis=0)
+    side = np.cross(tangent, normals)
+    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
+    d4 = np.diff(points, 4, axis=0)
+    noise_along = 1.4826 * float(np.median(np.abs(np.sum(d4 * normals[2:-2], axis=1)))) / math.sqrt(70.0)
+    noise_across = 1.4826 * float(np.median(np.abs(np.sum(d4 * side[2:-2], axis=1)))) / math.sqrt(70.0)
+    return (tol_m**2, depth_tol_m, n * noise_along**2, n * noise_across**2)
 
 
 def _whittaker_residual(points, normals, x):

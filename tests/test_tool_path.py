@@ -12,13 +12,6 @@ from planning import tool_path as tp
 from planning.kinematics import rotvec_log_batch
 
 
-def _second_difference_band(n):
-    d0 = np.full(n, 6.0)
-    d0[[0, -1]] = 1.0
-    d0[[1, -2]] = 5.0
-    d1 = np.full(n - 1, -4.0)
-    d1[[0, -1]] = -2.0
-    return d0, d1
 
 
 def _noisy_stroke(rng, n, noise_m):
@@ -42,7 +35,7 @@ def test_penta_solve_is_lapack_dpbsv():
     rng = np.random.default_rng(0)
     for _ in range(200):
         n = int(rng.integers(5, 120))
-        d0, d1 = _second_difference_band(n)
+        d0, d1 = tp._second_difference_band(n)
         lam = 10.0 ** rng.uniform(-6, 8)
         b = rng.normal(size=(n, 3))
         ab = np.zeros((3, n))
@@ -55,7 +48,7 @@ def test_penta_solve_is_lapack_dpbsv():
 
 
 def test_penta_solve_refuses_an_indefinite_band():
-    d0, d1 = _second_difference_band(8)
+    d0, d1 = tp._second_difference_band(8)
     _, info = tp._penta_solve(d0, d1, -1.0, np.ones((8, 3)))
     assert info > 0
 
@@ -66,7 +59,7 @@ def test_whittaker_step_verdicts_are_the_references():
     for _ in range(60):
         n = int(rng.integers(6, 90))
         pts, nrm = _noisy_stroke(rng, n, 10.0 ** rng.uniform(-5, -3))
-        d0, d1 = _second_difference_band(n)
+        d0, d1 = tp._second_difference_band(n)
         caps = (10.0 ** rng.uniform(-8, -6), 10.0 ** rng.uniform(-4, -2), n * 10.0 ** rng.uniform(-10, -7),
                 n * 10.0 ** rng.uniform(-10, -7))
         for lam in 10.0 ** np.linspace(-6, 8, 15):
@@ -82,7 +75,7 @@ def test_whittaker_step_verdicts_are_the_references():
 def test_whittaker_step_defers_a_check_at_its_cap():
     rng = np.random.default_rng(2)
     pts, nrm = _noisy_stroke(rng, 30, 1e-4)
-    d0, d1 = _second_difference_band(30)
+    d0, d1 = tp._second_difference_band(30)
     x, _ = tp._whittaker_reference(pts, nrm, d0, d1, 10.0, (1.0, 1.0, 1.0, 1.0))
     along, across2 = tp._whittaker_residual(pts, nrm, x)
     caps = (1.0, float(np.abs(along).max()), 1.0, 1.0)  # the depth check exactly at its cap
@@ -94,14 +87,8 @@ def _smooth_positions_reference(arc, points, normals, u, tol_m, depth_tol_m):
     n = len(points)
     if n < 5 or (tol_m <= 0 and depth_tol_m <= 0):
         return CubicSpline(arc, points, axis=0)(u), 0.0
-    d0, d1 = _second_difference_band(n)
-    tangent = np.gradient(points, arc, axis=0)
-    side = np.cross(tangent, normals)
-    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
-    d4 = np.diff(points, 4, axis=0)
-    noise_along = 1.4826 * float(np.median(np.abs(np.sum(d4 * normals[2:-2], axis=1)))) / math.sqrt(70.0)
-    noise_across = 1.4826 * float(np.median(np.abs(np.sum(d4 * side[2:-2], axis=1)))) / math.sqrt(70.0)
-    caps = (tol_m**2, depth_tol_m, n * noise_along**2, n * noise_across**2)
+    d0, d1 = tp._second_difference_band(n)
+    caps = tp._smoothing_caps(arc, points, normals, tol_m, depth_tol_m)
     lo, hi, best = -6.0, 8.0, (points, 0.0)
     x, ok = tp._whittaker_reference(points, normals, d0, d1, 10.0 ** hi, caps)
     if ok:
