@@ -128,6 +128,20 @@ def cos_sin(angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return w, s
 
 
+def rebase_chain(links: list[tuple[np.ndarray, str, np.ndarray, int]], tip: np.ndarray):
+    """A serial chain (``links`` and ``tip`` as :class:`ChainFK` takes them) with each joint
+    frame re-based so that its axis is z (F' = F B, B e_z = axis): per joint (rotation [3, 3],
+    translation [3] in the previous re-based frame, kind, column), and the tip's rotation and
+    translation in the last one. A joint is then a constant factor and a z rotation (z shift)."""
+    steps = []
+    prev_b = np.eye(3)
+    for placement, kind, axis, col in links:
+        b = _basis_with_z(np.asarray(axis, float))
+        steps.append((prev_b.T @ placement[:3, :3] @ b, prev_b.T @ placement[:3, 3], kind, col))
+        prev_b = b
+    return steps, prev_b.T @ tip[:3, :3], prev_b.T @ tip[:3, 3]
+
+
 class ChainFK:
     """Vectorised FK of one serial chain: root -> joints (revolute or prismatic) -> frame.
 
@@ -148,14 +162,7 @@ class ChainFK:
     """
 
     def __init__(self, links: list[tuple[np.ndarray, str, np.ndarray, int]], tip: np.ndarray):
-        steps = []
-        prev_b = np.eye(3)
-        for placement, kind, axis, col in links:
-            b = _basis_with_z(np.asarray(axis, float))
-            c_rot = prev_b.T @ placement[:3, :3] @ b
-            c_trans = prev_b.T @ placement[:3, 3]
-            steps.append((c_rot, c_trans, kind, col))
-            prev_b = b
+        steps, tip_rot, tip_trans = rebase_chain(links, tip)
         # the constant prefix: rotation rc, position p0 + sum(q[col] * v) of the prismatic joints
         rc, p0, self.prefix_prismatic = np.eye(3), np.zeros(3), []
         self.first_revolute = None  # its column, or None for a chain without one
@@ -169,8 +176,8 @@ class ChainFK:
             self.prefix_prismatic.append((col, rc[:, 2].copy()))
         self.prefix_rot, self.prefix_pos = rc, p0
         self.steps = [(_const_rotation(c_rot), _sparse(c_trans), kind, col) for c_rot, c_trans, kind, col in rest]
-        self.tip_rot = _const_rotation(prev_b.T @ tip[:3, :3])
-        self.tip_trans = _sparse(prev_b.T @ tip[:3, 3])
+        self.tip_rot = _const_rotation(tip_rot)
+        self.tip_trans = _sparse(tip_trans)
         self._compile()
 
     def _compile(self) -> None:

@@ -21,7 +21,7 @@ import numpy as np
 
 import config
 from config import ConfigError
-from planning.kinematics import ChainFK, _basis_with_z as basis_with_z, transform, xyz_rpy_transform
+from planning.kinematics import ChainFK, rebase_chain, transform, xyz_rpy_transform
 
 ARMS = ("left", "right")
 ARM_COLUMNS = {"left": np.arange(1, 7), "right": np.arange(7, 13)}
@@ -246,17 +246,12 @@ class RobotModel:
 
     def _kernel_chain(self, arm: str) -> KernelChain:
         """The chain as plain arrays, each joint frame re-based so that its axis is z (as in ChainFK)."""
-        links, tip = self._chain_links(arm)
-        rot, trans = np.empty((len(links), 3, 3)), np.empty((len(links), 3))
-        prev_b = np.eye(3)
-        for k, (placement, _, axis, _) in enumerate(links):
-            b = basis_with_z(np.asarray(axis, float))
-            rot[k] = prev_b.T @ placement[:3, :3] @ b
-            trans[k] = prev_b.T @ placement[:3, 3]
-            prev_b = b
-        return KernelChain(rot=rot, trans=trans, prismatic=np.array([kind == "P" for _, kind, _, _ in links]),
-                           columns=np.array([col for *_, col in links], np.int64), held=1,
-                           tip_rot=prev_b.T @ tip[:3, :3], tip_trans=prev_b.T @ tip[:3, 3])
+        steps, tip_rot, tip_trans = rebase_chain(*self._chain_links(arm))
+        return KernelChain(rot=np.array([c_rot for c_rot, *_ in steps]),
+                           trans=np.array([c_trans for _, c_trans, *_ in steps]),
+                           prismatic=np.array([kind == "P" for *_, kind, _ in steps]),
+                           columns=np.array([col for *_, col in steps], np.int64), held=1,
+                           tip_rot=tip_rot, tip_trans=tip_trans)
 
     def kernel_chain(self, arm: str) -> KernelChain:
         """The arm's chain (lift first) as plain arrays for compiled kernels (planning.ik_kernel)."""
@@ -296,24 +291,12 @@ class RobotModel:
         return self.data.oMf[fid].homogeneous.copy(), j[:, self.v_index]
 
     def arm_pose_jacobian(self, q: np.ndarray, arm: str) -> tuple[np.ndarray, np.ndarray]:
-        """TCP pose [4, 4] and the Jacobian [6, 6] of the arm's own joints only (IK's inner loop)."""
+        """TCP pose [4, 4] and the Jacobian [6, 6] of the arm's own joints only, by pinocchio
+        (what the compiled IK's pose and Jacobian are held to)."""
         pin = self._pin
         fid = self._tcp_frames[arm]
         j = pin.computeFrameJacobian(self.model, self.data, self._pin_q(q), fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         return self.data.oMf[fid].homogeneous, j[:, self._arm_v[arm]]
-
-    def arm_poses_jacobians(self, q: np.ndarray, arm: str) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`arm_pose_jacobian` for configurations q [M, 13]: poses [M, 4, 4], Jacobians [M, 6, 6]."""
-        pin = self._pin
-        fid = self._tcp_frames[arm]
-        cols = self._arm_v[arm]
-        poses = np.empty((len(q), 4, 4))
-        jac = np.empty((len(q), 6, 6))
-        for k, qk in enumerate(q):
-            j = pin.computeFrameJacobian(self.model, self.data, self._pin_q(qk), fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-            jac[k] = j[:, cols]
-            poses[k] = self.data.oMf[fid].homogeneous
-        return poses, jac
 
     def jacobian(self, q: np.ndarray, arm: str) -> np.ndarray:
         return self.tcp_pose_and_jacobian(q, arm)[1]

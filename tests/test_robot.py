@@ -296,17 +296,6 @@ def test_batched_fk_over_several_chunks_and_into_a_given_array(robot):
         np.testing.assert_allclose(out[k], robot.fk(q[k])[1], atol=1e-12)
 
 
-def test_batched_poses_and_jacobians_equal_pinocchio_one_by_one(robot):
-    rng = np.random.default_rng(9)
-    q = rng.uniform(robot.pos_min, robot.pos_max, size=(7, 13))
-    for arm in ("left", "right"):
-        poses, jac = robot.arm_poses_jacobians(q, arm)
-        for k in range(len(q)):
-            pose, j = robot.arm_pose_jacobian(q[k].copy(), arm)
-            np.testing.assert_array_equal(poses[k], pose)
-            np.testing.assert_array_equal(jac[k], j)
-
-
 @pytest.mark.parametrize("arm", ["left", "right"])
 def test_compiled_pose_and_jacobian_equal_pinocchio(robot, arm):
     """planning.ik_kernel's FK and LOCAL_WORLD_ALIGNED Jacobian on the robot's chain arrays
