@@ -81,7 +81,8 @@ def _calculate(dofs: int, current: np.ndarray, target: np.ndarray, vmax, amax, j
         raise PlanningError(f"{where}: Ruckig cannot plan it ({e})") from None
     except ValueError as e:  # a result code the binding has no name for, e.g. -101: a duration beyond its range
         code = str(e).split()[0] if str(e) else "?"
-        raise PlanningError(f"{where}: Ruckig cannot plan it (result code {code}: limits this small make the motion too long)") from None
+        raise PlanningError(f"{where}: Ruckig cannot plan it (result code {code}: "
+                            "limits this small make the motion too long)") from None
     if result not in (ruckig.Result.Working, ruckig.Result.Finished):
         raise PlanningError(f"{where}: Ruckig cannot plan it ({result})")
     return traj

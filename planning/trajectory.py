@@ -185,7 +185,8 @@ class Trajectory:
         q, qd, qdd = self.q, self.qd, self.qdd
         # the common case in one go: the compiled checks also fail on a NaN or infinity in q,
         # qd or qdd, so only t and the tool poses need their own finite sums here
-        if self._within_limits() and all(np.isfinite(getattr(self, k).sum()) for k in ("t", "tcp_left", "tcp_right")):
+        within = self._within_limits()
+        if within and all(np.isfinite(getattr(self, k).sum()) for k in ("t", "tcp_left", "tcp_right")):
             return out
         for key in ("t", "q", "qd", "qdd", "tcp_left", "tcp_right"):
             arr = getattr(self, key)
@@ -194,8 +195,8 @@ class Trajectory:
                 out.append(f"'{key}' has NaN or infinity at sample {k} (t = {self.t[k]:.3f} s)")
         if out:
             return out
-        if self._within_limits():
-            return out  # the common case; the pass below names each violation
+        if within:
+            return out  # (a tool pose's sum overflowed, its values are finite) the limits hold
 
         def report(values: np.ndarray, limit: np.ndarray, what: str, lo: np.ndarray | None = None, offset: int = 0,
                    scale: float = 1.0):
