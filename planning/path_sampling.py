@@ -58,8 +58,7 @@ def _sample(x, c, column, const, s, sd, sdd, sddd, sd3, store, q, qd, qdd, peaks
         v2 = v * v
         v3 = sd3[r]
         va3 = 3.0 * v * a
-        g = 1 if (abs(a) > RAMP_EPS or abs(jk) > RAMP_EPS) else 0
-        g = 1 - g  # 0: ramp, 1: cruise
+        g = 0 if (abs(a) > RAMP_EPS or abs(jk) > RAMP_EPS) else 1  # 0: ramp, 1: cruise
         cruise += g
         for k in range(m):
             c0 = c[0, i, k]
@@ -114,13 +113,6 @@ def sample_joint_path(x: np.ndarray, c: np.ndarray, moving: np.ndarray, const: n
         q, qd, qdd = np.empty((n, joints)), np.empty((n, joints)), np.empty((n, joints))
     else:
         q = qd = qdd = np.empty((0, joints))
-    if m == 0:  # nothing moves: constant rows
-        if store:
-            q[:] = const
-            qd[:] = 0.0
-            qdd[:] = 0.0
-        ramp = (np.abs(sdd) > RAMP_EPS) | (np.abs(sddd) > RAMP_EPS)
-        return (q, qd, qdd) if store else None, peaks, int(np.count_nonzero(~ramp))
     cruise = _sample(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(c, dtype=float), column,
                      np.ascontiguousarray(const, dtype=float), s, sd, sdd, sddd, sd**3, store, q, qd, qdd, peaks)
     return ((q, qd, qdd) if store else None), peaks, int(cruise)

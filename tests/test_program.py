@@ -665,6 +665,10 @@ def test_compiled_path_sampling_equals_the_chain_rule_to_the_bit(seed):
             assert np.array_equal(peaks[group, kind], want)
     none, _, _ = _joint_motion(spline, prof, store=False)
     assert none is None
+    # nothing moves: constant rows, no peaks, the same count of cruise samples
+    still_spline = JointSpline.through(sig, np.tile(knots[0], (k, 1)))
+    (q0, qd0, qdd0), peaks0, cruise0 = _joint_motion(still_spline, prof)
+    assert np.all(q0 == knots[0]) and not qd0.any() and not qdd0.any() and not peaks0.any() and cruise0 == cruise
 
 
 def test_planning_time_per_stage_comes_with_the_program(programs):
