@@ -352,10 +352,12 @@ class Execution:
                     long_stall_end = now
                 self.stats.host_stalls += 1
             last_tick = now
+            # just after a long stall of this process, what it has yet to read may explain what it sees
+            catching_up = now - long_stall_end < fb_timeout_ms / 1000.0
             # the bridge: feedback, its faults, and the stream
             fb = hw.feedback(fb_timeout_ms)
             if isinstance(fb, str):
-                if now - long_stall_end < fb_timeout_ms / 1000.0:
+                if catching_up:
                     continue
                 self._hold(fb)
                 break
@@ -364,7 +366,7 @@ class Execution:
             err = getattr(self.streamer, "error", None)
             waiting_for_stop = self._stopping and not self._retreat_planned
             if text or self._bridge_error or (err is not None and not waiting_for_stop):
-                if not text and not self._bridge_error and now - long_stall_end < fb_timeout_ms / 1000.0:
+                if not text and not self._bridge_error and catching_up:
                     # the stream ended during a long stall of this process: the bridge's own report of
                     # it (its watchdog) is still in the feedback this process has yet to read
                     continue
