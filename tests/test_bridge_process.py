@@ -307,3 +307,38 @@ def test_a_new_sim_bridge_waits_for_the_port_its_predecessor_still_holds():
 
     with pytest.raises(can.CanInitializationError, match="in use"):
         _listen(always_busy, "socket://127.0.0.1:1", 0.3)
+
+
+def test_sim_bridge_control_injects_named_faults_and_answers_each_request(tmp_path: Path) -> None:
+    """`massage sim-bridge --control` as the daemon starts it (test controls on): a named fault
+    reaches the running bridge, a bad request is a one-line refusal, and the bridge goes on."""
+    import config
+    from app.daemon.devices import SimBridgeProcess
+    from app.errors import AppError
+
+    cfg = config.load()
+    cfg["bridge"].update(channels=["socket://127.0.0.1:0"], **RT)
+    bcfg = bridge_config(cfg["bridge"])
+    sim = SimBridgeProcess(cfg, bcfg, control=True)
+    try:
+        sim.wait_ready(time.monotonic() + 60.0)
+        with BridgeClient.open(bridge_config(cfg["bridge"], channels=sim.channels)) as client:
+            client.enable()
+            with pytest.raises(AppError, match="unknown bridge fault 'melt'"):
+                sim.control({"fault": "melt"})
+            with pytest.raises(AppError, match="joint must be an integer"):
+                sim.control({"fault": "following_error", "joint": 99})
+            assert client.latest().state is S.HOLDING  # refused requests change nothing
+            assert sim.control({"fault": "reset"}) == "a restart"
+            fb = client.wait_for(lambda f: f.state is S.BOOT, 5.0)
+            assert fb.faults & BridgeFault.RESET
+            assert sim.control({"fault": "clear"}) == "every injected fault ended"
+    finally:
+        sim.close()
+    assert not sim.alive
+    quiet = SimBridgeProcess(cfg, bcfg)  # no --control: no requests taken
+    try:
+        with pytest.raises(AppError, match="without --control"):
+            quiet.control({"fault": "reset"})
+    finally:
+        quiet.close()

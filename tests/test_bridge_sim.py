@@ -19,6 +19,8 @@ from test_bridge_support import (
 
 from drivers.bridge import TrajectorySource
 from drivers.bridge import protocol as p
+from drivers.bridge.correction import AxisMap
+from drivers.bridge.inject import FAULT_NAMES, inject_fault
 from drivers.bridge.sim import SimBridge
 
 S, F, C = p.BridgeState, p.BridgeFault, p.Command
@@ -387,6 +389,60 @@ def test_each_fault_ends_in_a_controlled_stop(rig, name, expect) -> None:  # typ
         host.command(C.CLEAR_FAULT)
         sim.step(2)
         assert sim.state is S.HOLDING
+
+
+#: each named fault (drivers/bridge/inject.py) and the flag it must raise (the tool-axis map: below)
+NAMED_FAULTS = {
+    "crc": F.CRC, "sequence": F.SEQUENCE, "protocol": F.PROTOCOL, "watchdog": F.WATCHDOG, "late": F.UNDERRUN,
+    "bus_off": F.BUS_OFF, "following_error": F.FOLLOWING_ERROR, "position_limit": F.POSITION_LIMIT,
+    "velocity_limit": F.VELOCITY_LIMIT, "overflow": F.OVERFLOW, "reset": F.RESET,
+}  # fmt: skip
+
+
+def test_every_named_fault_has_a_case():
+    assert set(FAULT_NAMES) == set(NAMED_FAULTS) | {"correction", "clear"}
+
+
+@pytest.mark.parametrize("name", list(NAMED_FAULTS))
+def test_each_named_fault_raises_its_flag_then_clear_and_clear_fault_bring_it_back(rig, name) -> None:  # type: ignore[no-untyped-def]
+    cfg, sim, host = rig
+    built = (sim.pos_min.copy(), sim.pos_max.copy(), sim._step_max.copy(), sim.cfg)
+    s = _stream_then(sim, host, lambda: inject_fault(sim, name, joint=3))
+    assert s["faults"] & NAMED_FAULTS[name], (name, s["faults"])
+    assert s["state"] is not S.RUNNING  # stopped, in a controlled way
+    inject_fault(sim, "clear")
+    assert_no_jump(sim, skip_cmd=[3] if name == "following_error" else ())  # within the limits it was built with
+    np.testing.assert_array_equal(sim.pos_min, built[0])
+    np.testing.assert_array_equal(sim.pos_max, built[1])
+    np.testing.assert_array_equal(sim._step_max, built[2])
+    assert sim.cfg is built[3] and not sim.faults.any_bus_off()
+    for command in (C.CLEAR_FAULT, C.ENABLE):  # a restarted bridge boots disabled: enable it
+        host.command(command)
+        for _ in range(50):
+            sim.step(2)
+            host.heartbeat()
+    assert sim.state is S.HOLDING, (name, sim.state, sim.active_faults)
+
+
+def test_a_shallower_map_limit_makes_the_hosts_tool_axis_map_a_correction_fault(fd_rig) -> None:  # type: ignore[no-untyped-def]
+    cfg, sim, host = fd_rig
+    inject_fault(sim, "correction")
+    amap = AxisMap(seq=-1, valid=True, depth_max_m=0.005, height_max_m=0.005, u=np.ones(6), w=np.zeros(6))
+    assert sim._corr.on_axis(p.decode(*amap.frame(1, 0), fd=True), 1)[0] is F.CORRECTION
+    inject_fault(sim, "clear")
+    assert sim._corr.on_axis(p.decode(*amap.frame(2, 0), fd=True), 2) is None
+
+
+def test_named_faults_refuse_bad_names_and_arguments(fd_rig) -> None:  # type: ignore[no-untyped-def]
+    cfg, sim, host = fd_rig
+    with pytest.raises(ValueError, match="unknown bridge fault 'melt'.*crc"):
+        inject_fault(sim, "melt")
+    for bad in (13, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="joint must be an integer in"):
+            inject_fault(sim, "following_error", joint=bad)
+    with pytest.raises(ValueError, match="bus must be"):
+        inject_fault(sim, "bus_off", bus=1)
+    assert sim.state is S.HOLDING and not sim.active_faults
 
 
 def test_bridge_reset_ends_in_a_controlled_stop(rig) -> None:  # type: ignore[no-untyped-def]

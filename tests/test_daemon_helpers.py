@@ -184,3 +184,33 @@ def test_a_fresh_frame_is_one_whose_read_began_after_the_request():
             assert float(frame.source.split(":")[1]) == pytest.approx(cam.offset_x_m)
     finally:
         watcher.close()
+
+
+def test_the_bridge_test_control_reaches_an_in_process_or_a_spawned_simulator():
+    """`test/bridge` with a name of drivers/bridge/inject.py: on an in-process SimBridge it acts at
+    once; with a spawned one it forwards the request (sim-bridge --control); bad names and
+    arguments are one-line refusals."""
+    import types
+
+    from test_bridge_support import shutdown, sim_and_host
+
+    from app.daemon.testctl import bridge
+    from app.errors import AppError
+    from drivers.bridge import protocol as p
+
+    cfg, sim, host, buses = sim_and_host("fd")
+    try:
+        hw = types.SimpleNamespace(sim={"bridge": sim})
+        assert bridge(hw, {"fault": "reset"}) == {"fault": "reset", "done": "a restart"}
+        assert sim.active_faults & p.BridgeFault.RESET
+        with pytest.raises(AppError, match=r"unknown bridge fault 'melt' \(kill, crc, sequence"):
+            bridge(hw, {"fault": "melt"})
+        with pytest.raises(AppError, match="bridge fault following_error: joint must be an integer in"):
+            bridge(hw, {"fault": "following_error", "joint": 99})
+    finally:
+        shutdown(*buses)
+    asked: list[dict] = []
+    spawned = types.SimpleNamespace(control=lambda request: asked.append(request) or "a blocked axis")
+    got = bridge(types.SimpleNamespace(sim={"bridge_process": spawned}), {"fault": "following_error", "joint": 3})
+    assert got == {"fault": "following_error", "done": "a blocked axis"}
+    assert asked == [{"fault": "following_error", "joint": 3}]

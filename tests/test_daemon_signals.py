@@ -72,3 +72,24 @@ def test_two_signals_a_millisecond_apart_end_it():
     os.kill(proc.pid, signal.SIGTERM)
     os.kill(proc.pid, signal.SIGTERM)
     assert _finish(proc, 15.0) in (EXIT_OK, EXIT_HELD)  # idle: held or not, the robot was at rest
+
+
+def test_stop_signals_note_each_signal_and_give_the_old_handlers_back():
+    """The long-running commands' handler (sim-bridge, recorder, router, can-log) only notes the
+    signal; the main loop wakes for it; the replaced handlers come back on leaving."""
+    from app.signals import StopSignals
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    with StopSignals() as stop:
+        assert not stop and stop.first is None
+        assert signal.getsignal(signal.SIGTERM) == stop._note
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGINT)
+        t0 = time.monotonic()
+        stop.sleep_until_signalled(0.01)
+        assert time.monotonic() - t0 < 5.0
+        assert stop and stop.got == [signal.SIGTERM, signal.SIGINT] and stop.first == signal.SIGTERM
+    assert {s: signal.getsignal(s) for s in before} == before
+    woken = StopSignals()
+    woken.sleep_until_signalled(0.01, until=lambda: True)  # a condition of the caller ends the wait too
+    assert not woken

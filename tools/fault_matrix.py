@@ -16,6 +16,7 @@ home after a retreat), nothing recorded lost, and the operator's way back (docs/
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -69,9 +70,11 @@ class Row:
 class Daemon:
     """``massage daemon`` as a process with an operator client and a joints subscriber."""
 
-    def __init__(self, tmp: Path, name: str) -> None:
+    def __init__(self, tmp: Path, name: str, zenoh: dict[str, str] | None = None, recorder_zenoh: str = "") -> None:
         cfg = config.load()
         cfg["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{free_port()}"
+        cfg["zenoh"].update(zenoh or {})
+        cfg["teach"]["recorder_zenoh_config"] = recorder_zenoh
         cfg["bridge"]["channels"] = [f"socket://127.0.0.1:{free_port()}"]
         cfg["daemon"].update(test_controls=True)
         cfg["bridge"].update(buffer_capacity=250, horizon_ms=200, watchdog_ms=300)  # a shared machine's stalls
@@ -167,9 +170,22 @@ class Daemon:
             self.recover()  # a bridge underrun or a camera starved on a loaded host: again
         raise RuntimeError("never reached STROKING")
 
-    def robot(self) -> str:
+    def robot(self, settle_s: float = 5.0) -> str:
+        """home, held (standing still within ``settle_s``: a tool still backing off its axis after
+        a stop is allowed that long) or MOVING."""
+        deadline = time.monotonic() + settle_s
+        while not self.still() and time.monotonic() < deadline:
+            time.sleep(0.05)
         home = self.cmd("status").get("robot", {}).get("at_home")
-        return "home" if home else ("held" if self.still() else "MOVING")
+        if home or self.still():
+            return "home" if home else "held"
+        with self._lock:
+            js = list(self.joints)
+        if not js or time.monotonic() - js[-1][0] > 1.0:
+            return "MOVING (no joint telemetry for 1 s)"
+        tail = np.array([q for t, q in js if t >= js[-1][0] - 0.3])
+        moved = np.abs(tail - tail[-1]).max(axis=0)
+        return f"MOVING (joint {int(np.argmax(moved))} by {1e3 * moved.max():.2f} mrad in 0.3 s)"
 
     def recover(self) -> str:
         """docs/daemon.md, "Recovery": the operator's way back to IDLE at home, never 'estop'."""
@@ -228,8 +244,7 @@ def _mid_stroke(d: Daemon, row: Row, act: Callable[[], None], expect: tuple[str,
     row.final, row.robot = d.state(), d.robot()
     row.safe = row.final in expect and row.robot in ("held", "home")
     if not row.safe:
-        faults = d.cmd("status").get("faults") or []
-        row.note = f"last fault: {faults[-1].get('kind')}: {faults[-1].get('message')}"[:200] if faults else "no fault"
+        row.note = f"last fault: {_last_fault(d)}"
     row.way_back = d.recover()
 
 
@@ -289,6 +304,39 @@ def bridge_stall(d: Daemon, row: Row) -> None:
     _mid_stroke(d, row, act, ("FAULT",))
 
 
+def _moving_joint(d: Daemon) -> int:
+    """The arm joint that moved most over the last half second of telemetry (a narrowed limit
+    or a blocked axis must be one the stroke uses)."""
+    with d._lock:
+        js = list(d.joints)
+    tail = np.array([q for t, q in js if t >= js[-1][0] - 0.5])
+    return 1 + int(np.argmax(np.ptp(tail[:, 1:], axis=0)))
+
+
+def _bridge_fault(name: str, *, transient_s: float = 0.0) -> Callable[[Daemon, Row], None]:
+    """Row: the simulated bridge's named fault (drivers/bridge/inject.py) mid-stroke; it is then
+    cleared (``transient_s`` > 0: that long after the injection, as a bus-off recovers by itself)
+    and the operator's way back taken."""
+
+    def row_fn(d: Daemon, row: Row) -> None:
+        def act() -> None:
+            got = inject(d.client, "bridge", fault=name, joint=_moving_joint(d))
+            row.note = got.get("done", "")
+            if transient_s:
+                time.sleep(transient_s)
+                inject(d.client, "bridge", fault="clear")
+
+        _mid_stroke(d, row, act, ("FAULT",), lambda: inject(d.client, "bridge", fault="clear"))
+        row.note = f"{row.note}; the daemon's fault: {_last_fault(d)}" if row.safe else row.note
+
+    return row_fn
+
+
+def _last_fault(d: Daemon) -> str:
+    faults = d.cmd("status").get("faults") or []
+    return f"{faults[-1].get('kind')}: {faults[-1].get('message')}"[:160] if faults else "none"
+
+
 def malformed(d: Daemon, row: Row) -> None:
     before = d.state()
     bad = ["[" * 100_000 + "]" * 100_000, '{"strokes": NaN}', b"\xff\xfe", "x" * 70_000, "[1]", "{"]
@@ -346,6 +394,70 @@ def bridge_killed(d: Daemon, row: Row) -> None:
         fresh.close()
 
 
+#: the shipped configs' placeholder passwords, and this run's
+_PASSWORDS = {"secure-operator": ("change-me-too", "op-pass"), "secure-viewer": ("change-me-three", "view-pass"),
+              "secure-recorder": ("change-me-four", "rec-pass")}  # fmt: skip
+
+
+def _secure_configs(tmp: Path) -> dict[str, Path]:
+    """config/zenoh's secure configs (user/password authentication, access control) with passwords of this run."""
+    (tmp / "credentials.txt").write_text("operator1:op-pass\nviewer:view-pass\nrecorder:rec-pass\n")
+    out = {}
+    for name in ("secure-daemon", *_PASSWORDS):
+        text = (Path(config.CONFIG_DIR) / "zenoh" / f"{name}.json5").read_text()
+        if name in _PASSWORDS:
+            shipped, ours = _PASSWORDS[name]
+            text = text.replace(f'password: "{shipped}"', f'password: "{ours}"')
+        out[name] = tmp / f"{name}.json5"
+        out[name].write_text(text)
+    (tmp / "guess.json5").write_text(text.replace("rec-pass", "guess"))  # a known user, a wrong password
+    out["wrong password"] = tmp / "guess.json5"
+    (tmp / "anonymous.json5").write_text("{mode: 'client'}")
+    out["no credentials"] = tmp / "anonymous.json5"
+    return out
+
+
+def unauthorised(d: Daemon, row: Row) -> None:
+    """A daemon under the shipped access control: mid-stroke, a viewer's commands never reach it,
+    and a client with a wrong password or none cannot connect at all."""
+    from app.errors import UnavailableError
+    from app.net.operator import NoReply, OperatorClient
+
+    files = _secure_configs(d.tmp)
+    secure = Daemon(d.tmp, "daemon-secure", zenoh={"daemon_config": str(files["secure-daemon"]),
+                    "client_config": str(files["secure-operator"])}, recorder_zenoh=str(files["secure-recorder"]))  # fmt: skip
+    viewer = None
+    try:
+        secure.run_until_stroking()
+        as_viewer = {**secure.cfg, "zenoh": {**secure.cfg["zenoh"], "client_config": str(files["secure-viewer"])}}
+        viewer = OperatorClient(as_viewer, role="viewer")
+        t0 = time.monotonic()
+        unanswered = []
+        for name in ("estop", "stop", "shutdown", "plan", "teach_start"):
+            try:
+                viewer.request(name, {}, timeout_s=0.5)
+            except NoReply:
+                unanswered.append(name)
+        kept_on = secure.state() in ("STROKING", "RETREAT", "IDLE")  # not stopped, paused, E-stopped or shut down
+        refused = []
+        for who in ("wrong password", "no credentials"):
+            try:
+                OperatorClient({**secure.cfg, "zenoh": {**secure.cfg["zenoh"], "client_config": str(files[who])}}).close()
+            except UnavailableError:
+                refused.append(who)
+        took = time.monotonic() - t0
+        secure.wait_state("IDLE", "FAULT", timeout_s=60.0)  # the stroke ends as planned
+        row.final, row.robot = secure.state(), secure.robot()
+        row.note = (f"the viewer's {len(unanswered)} of 5 commands unanswered, the stroke {'went on' if kept_on else 'STOPPED'}; "
+                    f"{len(refused)} of 2 clients without valid credentials refused, in {took:.2f} s")  # fmt: skip
+        row.safe = len(unanswered) == 5 and kept_on and len(refused) == 2 and row.final == "IDLE" and row.robot in ("home", "held")
+        row.way_back = secure.recover()
+    finally:
+        if viewer is not None:
+            viewer.close()
+        secure.close()
+
+
 def daemon_killed(d: Daemon, row: Row) -> None:
     """kill -9 of the daemon mid-stroke: its simulated bridge ends with it (it holds, then its
     watchdog stops it); a new daemon finds the robot where it stopped and takes it home."""
@@ -371,7 +483,21 @@ ROWS: dict[str, tuple[str, Callable[[Daemon, Row], None]]] = {
     "E-stop": ("'estop' mid-stroke", estop),
     "SIGSTOP daemon": ("the daemon stopped for 1 s mid-stroke (the bridge's watchdog trips)", daemon_stall),
     "SIGSTOP sim-bridge": ("the simulated bridge stopped for 1 s mid-stroke (no feedback)", bridge_stall),
+    "bridge: CRC": ("a setpoint frame with a flipped bit reaches the bridge", _bridge_fault("crc")),
+    "bridge: sequence": ("a setpoint frame lost on the bus", _bridge_fault("sequence")),
+    "bridge: protocol": ("a setpoint frame a byte short", _bridge_fault("protocol")),
+    "bridge: watchdog": ("every host frame lost on the way to the bridge", _bridge_fault("watchdog")),
+    "bridge: underrun": ("the host's setpoints reach the bridge 400 ms late (its buffer runs dry)", _bridge_fault("late")),
+    "bridge: bus-off": ("the bridge's CAN controller bus-off for 0.5 s", _bridge_fault("bus_off", transient_s=0.5)),
+    "bridge: following error": ("a moving arm joint blocked", _bridge_fault("following_error")),
+    "bridge: position limit": ("the bridge's range of a moving joint narrower than the host's", _bridge_fault("position_limit")),
+    "bridge: velocity limit": ("the bridge's speed limit of a moving joint at 1 % of the host's", _bridge_fault("velocity_limit")),
+    "bridge: overflow": ("the bridge's buffer smaller than the host's setting (10 setpoints)", _bridge_fault("overflow")),
+    "bridge: correction": ("the bridge takes tool-axis maps only 0.1 mm deep", _bridge_fault("correction")),
+    "bridge: reset": ("the bridge restarts mid-stroke", _bridge_fault("reset")),
     "malformed commands": ("6 malformed 'plan' payloads (deep nesting, NaN, not UTF-8, 70 kB, not an object, not JSON)", malformed),
+    "unauthorised client": ("under the shipped access control, a viewer sends estop, stop, shutdown, plan and teach_start "
+                            "mid-stroke; clients with a wrong password or none connect", unauthorised),
     "kill -9 recorder": ("kill -9 of the spawned recorder while teaching", recorder_killed),
     "kill -9 sim-bridge": ("kill -9 of the simulated bridge process mid-stroke", bridge_killed),
     "kill -9 daemon": ("kill -9 of the daemon mid-stroke (its simulated bridge ends with it), then a new daemon", daemon_killed),
@@ -391,10 +517,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="*", choices=list(ROWS))
     ap.add_argument("--out", type=Path, help="also write the table to this Markdown file")
+    ap.add_argument("--keep", type=Path, metavar="DIR", help="run in DIR and keep the daemons' logs and configs there")
     args = ap.parse_args(argv)
     rows: list[Row] = []
     t_start = time.monotonic()
-    with tempfile.TemporaryDirectory(prefix="fault-matrix-") as tmp:
+    if args.keep:
+        args.keep.mkdir(parents=True, exist_ok=True)
+    with (contextlib.nullcontext(str(args.keep)) if args.keep else tempfile.TemporaryDirectory(prefix="fault-matrix-")) as tmp:
         d = Daemon(Path(tmp), "daemon")
         try:
             for name in args.only or list(ROWS):

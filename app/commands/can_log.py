@@ -29,7 +29,6 @@ import argparse
 import contextlib
 import os
 import re
-import signal
 import sys
 import threading
 import time
@@ -38,6 +37,7 @@ from typing import Any
 
 import config
 from app.errors import AppError, UnavailableError
+from app.signals import StopSignals
 
 SUFFIXES = (".log", ".blf")
 FLUSH_S = 0.1  # the most a kill -9 can take from the recording
@@ -147,13 +147,13 @@ def run(args: argparse.Namespace) -> int:
     if partial.exists():
         raise AppError(f"--out {out}: {partial} holds a recording that was interrupted; move it away first")
     buses = _open_listeners(bcfg)
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop = threading.Event()  # set by the main loop or a listener (--count, a bus error); never by a signal
+    signals = StopSignals().install()
     try:
         rec = _Recording(partial)
         listener = _Listener(rec, bcfg, args, stop, blf=out.suffix.lower() == ".blf")
         try:
-            _record(listener, buses, args.seconds, partial, out)
+            _record(listener, buses, args.seconds, partial, out, signals)
         except BaseException:
             with listener.lock, contextlib.suppress(Exception):
                 rec.finish()  # what was recorded stays in the partial file
@@ -162,8 +162,7 @@ def run(args: argparse.Namespace) -> int:
             rec.finish()
         os.replace(partial, out)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        signals.restore()
         close_buses(buses)
     print(f"can-log: {listener.count} frames written to {out}", flush=True)
     return 0
@@ -251,7 +250,7 @@ class _Listener:
             self.stop.set()
 
 
-def _record(listener: _Listener, buses: list[Any], seconds: float | None, partial: Path, out: Path) -> None:
+def _record(listener: _Listener, buses: list[Any], seconds: float | None, partial: Path, out: Path, signals: StopSignals) -> None:
     """Listen until stopped (a signal, ``--count``, a bus error) or ``seconds`` pass, flushing every FLUSH_S."""
     rec, stop, bcfg = listener.rec, listener.stop, listener.bcfg
     t0 = time.monotonic()
@@ -262,7 +261,7 @@ def _record(listener: _Listener, buses: list[Any], seconds: float | None, partia
     print(f"can-log: recording {bcfg.interface}:{','.join(bcfg.channels)} to {partial} "
           f"(renamed to {out.name} at the end)", file=sys.stderr, flush=True)  # fmt: skip
     try:
-        while not stop.wait(FLUSH_S):
+        while not stop.wait(FLUSH_S) and not signals:
             now = time.monotonic()
             with listener.lock:
                 rec.flush()

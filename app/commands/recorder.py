@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any
 import config
 from app.errors import UnavailableError
 from app.net.fleet import check_robot_arg, fleet_config
+from app.signals import StopSignals
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -78,12 +78,7 @@ def run(args: argparse.Namespace) -> int:
     why = use_realtime(tc.realtime_priority)
     if why:
         print(f"recorder: warning: {why}", file=sys.stderr, flush=True)
-    got: list[int] = []
-
-    def on_signal(signum: int, frame: Any) -> None:
-        got.append(signum)  # no lock here: one taken by the code this signal interrupts would deadlock it
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop = StopSignals().install()
     session = _open_client(cfg, args.wait)
     recorder = Recorder(
         session,
@@ -123,8 +118,7 @@ def run(args: argparse.Namespace) -> int:
                   f"move them into {folder} to list and play them on robot {robot_id}", file=sys.stderr, flush=True)  # fmt: skip
         listener = session.declare_subscriber(recorder.keys.teach_recorded, on_report)
         say(f"recorder: ready, recording robot {robot_id} into {folder}")
-        while not got:
-            time.sleep(0.2)
+        stop.sleep_until_signalled()
         listener.undeclare()
     finally:
         recorder.close()
@@ -132,7 +126,6 @@ def run(args: argparse.Namespace) -> int:
             session.close()
         except Exception:
             pass
-        for s, h in old.items():
-            signal.signal(s, h)
+        stop.restore()
     say("recorder: stopped")
     return 0

@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import argparse
 import signal
-import time
 
 import config
 from app.errors import EXIT_INTERRUPTED, EXIT_OK
+from app.signals import StopSignals
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -39,20 +39,13 @@ def run(args: argparse.Namespace) -> int:
     from app.net.session import open_router
 
     cfg = config.load(args.config)
-    got: list[int] = []
-
-    def on_signal(signum: int, frame: object) -> None:
-        got.append(signum)  # no lock here: one taken by the code this signal interrupts would deadlock it
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    session, endpoint = open_router(cfg, args.listen)
-    try:
-        print(f"router: listening on {endpoint}", flush=True)
-        print(f"router: ready (zenoh id {session.zid()})", flush=True)
-        while not got:
-            time.sleep(0.2)
-    finally:
-        session.close()
+    with StopSignals() as stop:
+        session, endpoint = open_router(cfg, args.listen)
+        try:
+            print(f"router: listening on {endpoint}", flush=True)
+            print(f"router: ready (zenoh id {session.zid()})", flush=True)
+            stop.sleep_until_signalled()
+        finally:
+            session.close()
     print("router: stopped", flush=True)
-    return EXIT_INTERRUPTED if got and got[0] == signal.SIGINT else EXIT_OK
+    return EXIT_INTERRUPTED if stop.first == signal.SIGINT else EXIT_OK

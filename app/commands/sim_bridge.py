@@ -2,7 +2,7 @@
 
     massage sim-bridge [--can slcan:socket://127.0.0.1:PORT ...] [--config FILE]
                        [--profile fd|classic] [--seed N] [--teach-arms left|right|both]
-                       [--limits robot|config] [--rt-priority N] [--stats]
+                       [--limits robot|config] [--rt-priority N] [--stats] [--control]
 
 The host then opens ``slcan`` on the printed ``socket://`` URL exactly as it opens a
 USB-serial adapter, so the daemon and the "hardware" are separate processes as they are
@@ -16,19 +16,25 @@ Joint limits (and the start pose) come from the robot model (planning.motion.rob
 ``[robot]``) when that module is installed; ``--limits config`` or its absence uses the
 ``[bridge.sim]`` defaults. Exit codes: 0 stopped by a signal, 2 bad input (config, a URL
 that is not loopback, a port in use).
+
+``--control`` (tests and tools/fault_matrix.py only; the daemon passes it with ``[daemon]
+test_controls = true``) takes fault-injection requests on stdin, one JSON object a line,
+``{"fault": NAME, ...}`` with a name of drivers/bridge/inject.py, and answers each with a
+``sim-bridge: control {"ok": true, "done": ...}`` (or ``"ok": false, "error"``) line.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
+import threading
 import time
 from typing import Any
 
 import config
 from app.errors import AppError
+from app.signals import StopSignals
 
 
 # A bridge that was just let go (its daemon killed) runs its controlled stop before it frees its
@@ -65,6 +71,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--limits", choices=["robot", "config"], default="robot",
                    help="joint limits from the robot model (URDF, default) or from [bridge.sim]")  # fmt: skip
     p.add_argument("--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority of the simulator's loop (default: [bridge.sim])")
+    p.add_argument("--control", action="store_true",
+                   help="test only: take fault-injection requests on stdin, one JSON object a line "
+                   "({\"fault\": NAME, ...}: drivers/bridge/inject.py), each answered on stdout")  # fmt: skip
     p.add_argument("--stats", action="store_true", help="when stopped, print a summary (ticks, late ticks, bus load) and the time of each E-stop")
     p.set_defaults(func=run)
 
@@ -97,6 +106,24 @@ def spawn(extra_args: list[str], *, buses: int = 1, timeout_s: float = 60.0, **p
     proc.kill()
     proc.wait()
     raise AppError(f"massage sim-bridge did not become ready (exit code {proc.returncode})")
+
+
+def _serve_control(sim: Any, lines: Any) -> None:
+    """``--control``: each stdin line a request ``{"fault": NAME, ...args}``; each answered with one
+    ``sim-bridge: control {"ok": ..., "done" | "error": ...}`` line. Ends at end of input."""
+    from drivers.bridge.inject import CONTROL_REPLY, inject_fault
+
+    for line in lines:
+        try:
+            request = json.loads(line)
+            if not isinstance(request, dict) or not isinstance(request.get("fault"), str):
+                raise ValueError('a request is a JSON object with a "fault" name')
+            name = request.pop("fault")
+            answer = {"ok": True, "done": inject_fault(sim, name, **request)}
+            print(f"sim-bridge: injected {name} {json.dumps(request)}", file=sys.stderr, flush=True)
+        except (ValueError, TypeError) as e:
+            answer = {"ok": False, "error": str(e)}
+        print(CONTROL_REPLY + json.dumps(answer), flush=True)
 
 
 def _limits(cfg: dict[str, Any], which: str) -> tuple[dict[str, Any], str]:
@@ -150,14 +177,11 @@ def run(args: argparse.Namespace) -> int:
             except Exception as e:  # can.CanInitializationError: port in use, not loopback
                 raise BusError(f"bus {i}: {e}") from None
         sim = SimBridge(bcfg, buses, **limits)
-        got: list[int] = []
-
-        def on_signal(signum: int, frame: Any) -> None:
-            got.append(signum)  # no lock here: one taken by the code this signal interrupts would deadlock it
-
-        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        stop = StopSignals().install()
         try:
             sim.start()
+            if args.control:
+                threading.Thread(target=_serve_control, args=(sim, sys.stdin), name="sim-bridge-control", daemon=True).start()
             for i, bus in enumerate(buses):
                 print(f"sim-bridge: bus {i} listening on {bus.endpoint}", flush=True)
             load = ", ".join(f"bus {b.bus} {100 * b.worst:.1f} %" for b in profile_load(bcfg))
@@ -167,12 +191,10 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr, flush=True,
             )  # fmt: skip
             print("sim-bridge: ready", flush=True)
-            while not got:
-                time.sleep(0.2)
+            stop.sleep_until_signalled()
         finally:
             sim.close()
-            for s, h in old.items():
-                signal.signal(s, h)
+            stop.restore()
         if args.stats:
             st = sim.stats
             loads = " ".join(f"{100 * n:.1f}%/{100 * w:.1f}%" for n, w in sim.bus_load())

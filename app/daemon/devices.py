@@ -16,6 +16,7 @@ import dataclasses
 import json
 import logging
 import os
+import queue
 import re
 import signal
 import subprocess
@@ -36,6 +37,7 @@ from app.daemon.safety import SafetyConfig
 from app.daemon.settings import DaemonConfig
 from app.errors import AppError, UnavailableError
 from app.jobs.warm_up import warm_up
+from drivers.bridge.inject import CONTROL_REPLY
 
 log = logging.getLogger("massage.daemon")
 
@@ -156,19 +158,22 @@ def _free_port_channels(bcfg: Any) -> bool:
 class SimBridgeProcess:
     """``massage sim-bridge`` as a child process; its output goes to the daemon's log."""
 
-    def __init__(self, cfg: Mapping[str, Any], bcfg: Any) -> None:
+    def __init__(self, cfg: Mapping[str, Any], bcfg: Any, *, control: bool = False) -> None:
         self._tmp = Path(tempfile.mkdtemp(prefix="massage-sim-bridge-"))
         cfg_file = write_config(cfg, self._tmp / "config.toml")
-        argv = [sys.executable, "-m", "app", "sim-bridge", "--config", str(cfg_file)]
+        argv = [sys.executable, "-m", "app", "sim-bridge", "--config", str(cfg_file)] + (["--control"] if control else [])
         log.info("starting the simulated bridge: %s", " ".join(argv[2:]))
         # its own process group: a Ctrl-C in the daemon's terminal must not kill the "hardware"
         # before the daemon has stopped the robot with it
         self.proc = subprocess.Popen(
-            argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            start_new_session=True, preexec_fn=child_preexec, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            argv, stdin=subprocess.PIPE if control else subprocess.DEVNULL, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True, start_new_session=True, preexec_fn=child_preexec,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )  # fmt: skip
         self.ready = threading.Event()
         self.channels: list[str] = []  # the socket:// URL of each bus, as the simulator printed it
+        self._replies: queue.Queue[dict[str, Any]] = queue.Queue()  # --control's answers
+        self._control_lock = threading.Lock()
         self._reader = threading.Thread(target=self._read, name="sim-bridge-output", daemon=True)
         self._reader.start()
 
@@ -182,6 +187,30 @@ class SimBridgeProcess:
                 self.channels.append(listening.group(1))
             if line.startswith("sim-bridge: ready"):
                 self.ready.set()
+            if line.startswith(CONTROL_REPLY):  # --control's answer to a request
+                try:
+                    self._replies.put(json.loads(line[len(CONTROL_REPLY):]))
+                except ValueError:
+                    self._replies.put({"ok": False, "error": f"unreadable reply: {line}"})
+
+    def control(self, request: Mapping[str, Any], timeout_s: float = 5.0) -> str:
+        """Fault injection (test controls): one ``--control`` request; what it did, or AppError."""
+        if self.proc.stdin is None:
+            raise AppError("the simulated bridge was started without --control ([daemon] test_controls = false)")
+        with self._control_lock:
+            while not self._replies.empty():
+                self._replies.get_nowait()
+            try:
+                self.proc.stdin.write(json.dumps(dict(request)) + "\n")
+                self.proc.stdin.flush()
+                reply = self._replies.get(timeout=timeout_s)
+            except (OSError, ValueError):
+                raise AppError("the simulated bridge is gone") from None
+            except queue.Empty:
+                raise AppError(f"the simulated bridge did not answer a control request within {timeout_s:g} s") from None
+        if not reply.get("ok"):
+            raise AppError(f"simulated bridge: {reply.get('error')}")
+        return str(reply.get("done", ""))
 
     def wait_ready(self, deadline: float) -> None:
         """Until the simulator says it listens; UnavailableError if it exits or takes too long."""
@@ -211,6 +240,11 @@ class SimBridgeProcess:
                 self.proc.kill()
                 self.proc.wait(timeout=5.0)
         self._reader.join(timeout=2.0)
+        if self.proc.stdin is not None:
+            try:
+                self.proc.stdin.close()
+            except OSError:
+                pass
         for f in self._tmp.iterdir():
             f.unlink()
         self._tmp.rmdir()
@@ -276,7 +310,7 @@ def open_hardware(cfg: Mapping[str, Any], settings: DaemonConfig, safety: Safety
             log.info("[bridge] is %s on %s, not a local simulator: connecting to it", bcfg.interface, bcfg.channels)
             mode = "external"
         if mode == "spawn":
-            proc = SimBridgeProcess(cfg, bcfg)
+            proc = SimBridgeProcess(cfg, bcfg, control=settings.test_controls)
             hw.sim["bridge_process"] = proc
             hw.closers.append(("simulated bridge", proc.close))
         elif mode == "in-process":

@@ -80,18 +80,24 @@ def force_sensor(hw: Hardware, args: dict[str, Any]) -> dict[str, Any]:
 
 
 def bridge(hw: Hardware, args: dict[str, Any]) -> dict[str, Any]:
-    fault = str(args.get("fault", ""))
+    """A fault of the simulated bridge: ``kill`` (the spawned process dies) or one of
+    drivers.bridge.inject's names, in the process (``--control``) or in-process."""
+    from drivers.bridge.inject import FAULT_NAMES, inject_fault
+
+    args = dict(args)
+    fault = str(args.pop("fault", ""))
     if fault == "kill":
         _sim(hw, "bridge_process").kill()
         return {"killed": True}
-    sim = _sim(hw, "bridge")
-    if fault == "stuck_axis":
-        sim.inject_stuck_axis(int(args.get("joint", 1)), bool(args.get("stuck", True)))
-    elif fault == "reset":
-        sim.inject_reset()
-    else:
-        raise AppError(f"unknown bridge fault {fault!r} (stuck_axis, reset, kill)")
-    return {"fault": fault}
+    if fault not in FAULT_NAMES:
+        raise AppError(f"unknown bridge fault {fault!r} (kill, {', '.join(FAULT_NAMES)})")
+    sim = hw.sim.get("bridge")
+    if sim is not None:
+        try:
+            return {"fault": fault, "done": inject_fault(sim, fault, **args)}
+        except ValueError as e:
+            raise AppError(f"bridge fault {fault}: {e}") from None
+    return {"fault": fault, "done": _sim(hw, "bridge_process").control({"fault": fault, **args})}
 
 
 CONTROLS = {"move_body": move_body, "scene": scene, "camera": camera, "force": force, "force_sensor": force_sensor, "bridge": bridge}

@@ -1,4 +1,4 @@
-"""Frame-level fault injection for the simulated bridge: drop, delay or corrupt frames; bus-off.
+"""Frame-level fault injection for the simulated bridge: drop, delay, corrupt or truncate frames; bus-off.
 
 The rules act where the bridge's CAN controller sits: on frames it receives ("rx") or
 sends ("tx"), per bus, optionally only for some identifiers, after skipping a number of
@@ -18,7 +18,7 @@ import can
 
 @dataclasses.dataclass
 class _Rule:
-    kind: str  # "drop", "corrupt", "delay"
+    kind: str  # "drop", "corrupt", "truncate", "delay"
     direction: str  # "rx" or "tx"
     ids: frozenset[int] | None
     bus: int | None
@@ -67,6 +67,10 @@ class FrameFaults:
         """Flip one payload bit of the next ``count`` matching frames (what the CAN CRC missed)."""
         self._add(_Rule("corrupt", direction, self._ids(ids), bus, skip, count, byte=byte, bit=bit))
 
+    def truncate(self, count: int | None = 1, *, ids=None, direction: str = "rx", bus: int | None = None, skip: int = 0) -> None:  # type: ignore[no-untyped-def]
+        """Cut the last payload byte of the next ``count`` matching frames (a wrong length)."""
+        self._add(_Rule("truncate", direction, self._ids(ids), bus, skip, count))
+
     def delay(self, delay_ms: int, count: int | None = None, *, ids=None, direction: str = "rx", bus: int | None = None, skip: int = 0) -> None:  # type: ignore[no-untyped-def]
         """Hold matching frames back ``delay_ms`` ticks (None: every one until :meth:`clear`)."""
         if delay_ms < 1:
@@ -114,10 +118,12 @@ class FrameFaults:
                 if rule.kind == "drop":
                     self.dropped += 1
                     return []
-                if rule.kind == "corrupt":
+                if rule.kind in ("corrupt", "truncate"):
                     data = bytearray(msg.data)
-                    if data:
+                    if data and rule.kind == "corrupt":
                         data[rule.byte % len(data)] ^= 1 << (rule.bit % 8)
+                    elif data:
+                        del data[-1]
                     msg = can.Message(
                         arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id, is_fd=msg.is_fd,
                         bitrate_switch=msg.bitrate_switch, data=bytes(data), timestamp=msg.timestamp, channel=msg.channel,

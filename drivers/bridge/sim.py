@@ -27,6 +27,7 @@ import random
 import threading
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import can
 import numpy as np
@@ -177,7 +178,8 @@ class SimBridge:
     Limits come in as arrays (the app reads them from the robot model); missing ones take
     ``cfg.sim``'s defaults. ``start()`` runs the 1 ms loop in a thread; without it,
     ``step(n)`` runs ticks by hand. Fault injection: :attr:`faults` (frames, bus-off),
-    :meth:`inject_reset`, :meth:`inject_stuck_axis`.
+    :meth:`inject_reset`, :meth:`inject_stuck_axis`, :meth:`inject_mismatch`;
+    :meth:`clear_injected` ends them.
     """
 
     def __init__(
@@ -236,6 +238,7 @@ class SimBridge:
         self.v_cmd = np.zeros(n)
         self.a_cmd = np.zeros(n)
         self._stuck = np.zeros(n, bool)
+        self._as_built: tuple[Any, ...] | None = None  # the settings before an inject_mismatch
 
         self.faults = FrameFaults(len(self.buses))
         self.stats = SimStats()
@@ -452,6 +455,50 @@ class SimBridge:
             self._stuck[joint] = stuck
             if stuck:
                 self.v_true[joint] = 0.0
+
+    def inject_mismatch(self, what: str, joint: int = 1) -> None:
+        """The bridge's own settings turn narrower than the host's (a swapped or misconfigured
+        bridge), so that what the host sends next breaks them:
+
+        - ``"position"``: ``joint``'s range shrinks to 1 mrad either side of where it is commanded;
+        - ``"velocity"``: ``joint``'s step limit to 1 % of its speed limit;
+        - ``"buffer"``: the buffer to 10 setpoints;
+        - ``"correction"``: the deepest tool-axis map it takes to 0.1 mm.
+
+        :meth:`clear_injected` restores the settings it was built with.
+        """
+        with self._lock:
+            self._keep_as_built()
+            if what == "position":
+                self.pos_min[joint] = self.q_cmd[joint] - 1e-3
+                self.pos_max[joint] = self.q_cmd[joint] + 1e-3
+            elif what == "velocity":
+                self._step_max[joint] *= 0.01
+            elif what == "buffer":
+                self.cfg = dataclasses.replace(self.cfg, buffer_capacity=10)
+            elif what == "correction":
+                if self._corr is None:
+                    raise ValueError(f"the {self.cfg.profile} profile carries no tool-axis corrections")
+                self._corr.cfg = dataclasses.replace(self._corr.cfg, correction_max_mm=0.1)
+            else:
+                raise ValueError(f"unknown mismatch {what!r} (position, velocity, buffer, correction)")
+
+    def _keep_as_built(self) -> None:
+        if self._as_built is None:
+            corr = self._corr.cfg if self._corr is not None else None
+            self._as_built = (self.pos_min.copy(), self.pos_max.copy(), self._step_max.copy(), self.cfg, corr)
+
+    def clear_injected(self) -> None:
+        """Every injected fault ends: frame rules and bus-off, stuck axes, narrowed settings.
+        What the bridge latched stays latched until the host's clear_fault."""
+        with self._lock:
+            self.faults.clear()
+            self._stuck[:] = False
+            if self._as_built is not None:
+                self.pos_min, self.pos_max, self._step_max, self.cfg, corr = self._as_built
+                if self._corr is not None:
+                    self._corr.cfg = corr
+                self._as_built = None
 
     # ------------------------------------------------------------------ frames in
 
