@@ -380,3 +380,25 @@ def test_channel_fold_and_flags_known_answer() -> None:
     ch = CorrectionChannel(bridge_config({}))
     assert ch.released and not ch.active and ch.state_flags() == p.CorrectionStateFlag.NONE
     assert ch.z_counts() == (0, 0)
+
+
+def test_a_blocked_axis_freed_after_its_fault_stays_where_it_stood() -> None:
+    """A joint blocked mid-press: FOLLOWING_ERROR, the tool backs off along its axis through the
+    other joints and folds the correction in; when the obstacle is gone, the freed joint stays
+    where it stood (it does not catch up with a back-off it never made)."""
+    r = Rig()
+    try:
+        r.tick(5)
+        press(r, 0.005)
+        r.sim.inject_stuck_axis(3)
+        r.target = (0.03, 0.0)  # the force loop presses on
+        r.tick(5000)
+        assert r.sim.state is S.FAULT and r.sim.active_faults & F.FOLLOWING_ERROR
+        stood = r.sim.snapshot()["q_true"]
+        r.sim.clear_injected()
+        r.tick(500)
+        s = r.sim.snapshot()
+        np.testing.assert_allclose(s["q_true"], stood, atol=1e-6)
+        np.testing.assert_allclose(s["q_cmd"], s["q_out"], atol=1e-12)
+    finally:
+        r.close()

@@ -791,6 +791,10 @@ class SimBridge:
         """The axes follow the command: the path plus the tool-axis correction (section 13)."""
         if self._corr is not None:
             self._dq = self._corr.step(self.tick, self.state is S.RUNNING and not self._priming)
+        if self._stuck.any() and self.state is not S.RUNNING:
+            # stopped: a blocked axis is held where it stands, its share of the tool's back-off
+            # included, so that it does not catch up with a motion it never made once freed
+            self.q_cmd[self._stuck] = self.q_true[self._stuck] - self._dq[self._stuck]
         q_out = self.q_cmd + self._dq
         if self._corr is not None and self._corr.active:
             self._check_corrected(q_out, q_out_prev)
