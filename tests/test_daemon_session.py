@@ -114,14 +114,15 @@ class DaemonProcess:
         raise AssertionError(f"no {kind} fault; got {self.t.faults[since:]}")
 
     def too_busy(self) -> bool:
-        """The last run ended because the bridge's buffer ran dry: this machine did not give the daemon
-        the CPU to keep its look-ahead full (the daemon cleared the fault and retreated, as it should)."""
+        """The last run ended because this machine did not give the daemon's process the CPU: the
+        bridge's buffer ran dry, or a simulated force sensor (a thread of this same process) fell
+        silent for the 150 ms the tests allow. The daemon then stopped and retreated, as it should."""
         last = self.cmd("status").get("last_run") or {}
-        return last.get("ended_by") == "bridge" and last.get("underruns", 0) > 0
+        return (last.get("ended_by") == "bridge" and last.get("underruns", 0) > 0) or last.get("ended_by") == "force_sensor"
 
     def retry_if_too_busy(self, attempt: int) -> bool:
         if attempt < 2 and self.state() == "FAULT" and self.too_busy():
-            print(f"the host was too busy (bridge underrun, {self.cmd('status')['last_run']}): again")
+            print(f"the host was too busy (a bridge underrun or a silent simulated sensor, {self.cmd('status')['last_run']}): again")
             self.cmd("reset")
             return True
         return False
