@@ -377,6 +377,38 @@ def recorder_killed(d: Daemon, row: Row) -> None:
     row.safe = row.final == "FAULT" and row.robot == "held"
 
 
+def recorder_stall(d: Daemon, row: Row) -> None:
+    """SIGSTOP of the recorder for 2 s while teaching: teaching goes on (the arm under the
+    person's hand, as before), the recorder catches up or reports the gap, and 'stop' ends
+    the lesson with its file finished."""
+    from app.teach.recordings import load_recording
+
+    d.cmd("teach_start", {"name": "matrix-stall"})
+    time.sleep(1.0)
+    pid = _pid_of(d.proc.pid, b"recorder")
+    t0 = time.monotonic()
+    os.kill(pid, signal.SIGSTOP)  # type: ignore[arg-type]
+    time.sleep(2.0)
+    during = d.state()
+    os.kill(pid, signal.SIGCONT)  # type: ignore[arg-type]
+    time.sleep(1.0)
+    row.to_safe_s = None
+    try:
+        d.cmd("stop")
+    except CommandRefused as e:  # a recorder fault already ended the lesson
+        row.note = f"stop refused: {e}"[:200]
+    row.final, row.robot = d.wait_state("IDLE", "FAULT", timeout_s=30.0), d.robot()
+    try:
+        rec = load_recording("matrix-stall", Path(d.cfg["teach"]["recordings_dir"]))
+        missing = sum(int(g.get("missing", 0)) for g in rec.gaps)
+        row.lost = f"{missing} of {len(rec.seq) + missing} samples ({len(rec.gaps)} gap(s)); {rec.duration_s:.2f} s recorded"
+        row.safe = rec.finished and rec.duration_s > time.monotonic() - t0 - 1.0 and row.robot in ("held", "home")
+    except Exception as e:
+        row.lost = f"the recording: {e}"[:200]
+    row.note = f"{row.note + '; ' if row.note else ''}{during} while the recorder was stopped"
+    row.way_back = d.recover()
+
+
 def bridge_killed(d: Daemon, row: Row) -> None:
     fresh = Daemon(d.tmp, "daemon-b")
     try:
@@ -498,6 +530,7 @@ ROWS: dict[str, tuple[str, Callable[[Daemon, Row], None]]] = {
     "malformed commands": ("6 malformed 'plan' payloads (deep nesting, NaN, not UTF-8, 70 kB, not an object, not JSON)", malformed),
     "unauthorised client": ("under the shipped access control, a viewer sends estop, stop, shutdown, plan and teach_start "
                             "mid-stroke; clients with a wrong password or none connect", unauthorised),
+    "SIGSTOP recorder": ("the recorder stopped for 2 s while teaching, then 'stop'", recorder_stall),
     "kill -9 recorder": ("kill -9 of the spawned recorder while teaching", recorder_killed),
     "kill -9 sim-bridge": ("kill -9 of the simulated bridge process mid-stroke", bridge_killed),
     "kill -9 daemon": ("kill -9 of the daemon mid-stroke (its simulated bridge ends with it), then a new daemon", daemon_killed),
