@@ -735,6 +735,26 @@ def test_retreat_backs_off_along_the_tool_axis_then_goes_home(programs, robot, m
     assert moved @ -axis == pytest.approx(np.linalg.norm(moved), rel=1e-3)
 
 
+@pytest.mark.parametrize("where", [0.1, 0.4, 0.7, 0.95])
+def test_a_way_home_from_anywhere_keeps_both_tools_under_the_point_to_point_speed_cap(programs, robot, mcfg, where):
+    """The reported run: after a bridge restart mid-stroke the way home planned from where the
+    arms stopped moved the left tool at 0.755 m/s, the checks refused it (0.75 m/s) again and
+    again, and the robot could not be brought home. With fast point-to-point moves a random
+    stop pose must still give a way home under [motion] p2p_tool_speed_mm_s, slowed in time only."""
+    from planning.motion.phase import tool_speed_peak
+
+    fast = dataclasses.replace(mcfg, p2p_velocity_fraction=1.0, p2p_tool_speed_mm_s=250.0)
+    _, traj = programs["seed11"]
+    q = traj.q[int(where * (len(traj.q) - 1))]  # stopped anywhere along a program
+    capped = plan_retreat(q, robot, fast)
+    free = plan_retreat(q, robot, dataclasses.replace(fast, p2p_tool_speed_mm_s=790.0))
+    assert capped.check_limits() == []
+    np.testing.assert_allclose(capped.q[-1], robot.home_q, atol=1e-9)
+    assert tool_speed_peak(robot, capped.q) <= 0.25 * (1 + 1e-3)
+    if tool_speed_peak(robot, free.q) > 0.25:  # the cap acted: the same way, slower
+        assert capped.duration_s > free.duration_s
+
+
 # ---------------------------------------------------------------- the command line
 
 

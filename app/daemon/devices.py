@@ -88,6 +88,19 @@ def write_config(cfg: Mapping[str, Any], path: Path) -> Path:
     return path
 
 
+def _within_tool_speed(mcfg: Any, cfg: Mapping[str, Any]) -> Any:
+    """``[motion] p2p_tool_speed_mm_s`` kept within 95 % of ``[safety] max_tool_speed_m_s``: every
+    point-to-point move (a way home from wherever the robot stopped above all) must pass the checks."""
+    from app.daemon.safety import safety_config
+
+    limit_mm_s = 0.95 * safety_config(cfg).max_tool_speed_m_s * 1e3
+    if mcfg.p2p_tool_speed_mm_s <= limit_mm_s:
+        return mcfg
+    log.info("[motion] p2p_tool_speed_mm_s %.0f lowered to %.0f (95 %% of [safety] max_tool_speed_m_s)",
+             mcfg.p2p_tool_speed_mm_s, limit_mm_s)  # fmt: skip
+    return dataclasses.replace(mcfg, p2p_tool_speed_mm_s=limit_mm_s)
+
+
 class Planner:
     """Perception (planning.perception.pipeline) and motion (planning.motion.program, planning.motion.retreat, planning.motion.online) for the daemon."""
 
@@ -99,7 +112,7 @@ class Planner:
         self.cfg = cfg
         self.robot = robot
         self.pipeline = pipeline_config(cfg)
-        self.motion_cfg = motion_config(cfg)
+        self.motion_cfg = _within_tool_speed(motion_config(cfg), cfg)
         self.labeller = configured_labeller(cfg)  # [camera] labeller, for frames without labels
 
     def label(self, frame: Any) -> tuple[Any, dict[str, Any]]:

@@ -8,6 +8,7 @@ phases share their joining sample. planning.motion.builder assembles and checks 
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 
@@ -56,4 +57,26 @@ def p2p_phase(ctx: MotionContext, q_from: np.ndarray, q_to: np.ndarray, phase: s
         raise PlanningError(f"{where}: target puts joint {robot.joint_names[bad[0]]} outside its limits")
     with ctx.clock("point-to-point"):
         s = point_to_point(q_from, q_to, lim.p2p_vel, lim.acc, lim.jerk, where)
+        cap = ctx.cfg.p2p_tool_speed_mm_s * 1e-3
+        for _ in range(3):  # time scaling by k scales every tool speed by k; a second pass mops up rounding
+            peak = tool_speed_peak(ctx.robot, s.p, stride=5)
+            if peak <= cap:
+                break
+            k = 0.98 * cap / peak  # 2 % for the program's assembly of its phases
+            s = point_to_point(q_from, q_to, lim.p2p_vel * k, lim.acc * k**2, lim.jerk * k**3, where)
     return Phase(s.p, s.v, s.a, PHASE_CODE[phase], stroke=stroke, where=where, in_air=ARMS)
+
+
+def tool_speed_peak(robot: Any, q: np.ndarray, dt: float = 1e-3, stride: int = 1) -> float:
+    """The fastest either tool moves along joint samples ``q`` [N, 13] taken ``dt`` apart, m/s,
+    measured over every ``stride``-th sample (a smooth move's chord speed over a few ms is its
+    speed within a fraction of a per cent)."""
+    q = np.concatenate([q[::stride], q[-1:]]) if stride > 1 else q
+    dt = dt * stride
+    if len(q) < 2:
+        return 0.0
+    peak = 0.0
+    for poses in robot.fk_batch(q):
+        step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+        peak = max(peak, float(step.max()) / dt)
+    return peak

@@ -59,6 +59,8 @@ class MotionConfig:
     air_jerk_mm_s3: float = bounded(6000.0, gt=0.0, le=1e6, unit="mm/s^3")
     rotation_radius_mm: float = bounded(_TP.rotation_radius_m * 1e3, gt=0.0, le=1000.0, unit="mm")
     p2p_velocity_fraction: float = bounded(0.5, gt=0.0, le=1.0)
+    p2p_tool_speed_mm_s: float = bounded(600.0, gt=0.0, le=790.0, unit="mm/s",
+                                         bound="[safety] max_tool_speed_m_s's hard bound, 0.79 m/s")
     acceleration_fraction: float = bounded(0.5, gt=0.0, lt=1.0, bound="the online executor needs the rest to pause")
     jerk_fraction: float = bounded(0.5, gt=0.0, lt=1.0, bound="the online executor needs the rest to pause")
     knot_spacing_mm: float = bounded(10.0, gt=0.0, le=200.0, unit="mm")
