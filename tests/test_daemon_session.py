@@ -121,17 +121,25 @@ class DaemonProcess:
         return (last.get("ended_by") == "bridge" and last.get("underruns", 0) > 0) or last.get("ended_by") == "force_sensor"
 
     def retry_if_too_busy(self, attempt: int) -> bool:
-        if attempt < 2 and self.state() == "FAULT" and self.too_busy():
+        if self.state() in ("RETREAT", "APPROACH", "STROKING"):  # a fault just after contact: its retreat first
+            self.wait_state("FAULT", "IDLE")
+        if attempt < 3 and self.state() == "FAULT" and self.too_busy():
             print(f"the host was too busy (a bridge underrun or a silent simulated sensor, {self.cmd('status')['last_run']}): again")
             self.cmd("reset")
             return True
         return False
 
     def run_until_stroking(self, strokes: list[str]) -> dict:
-        for attempt in range(3):
+        """Plan and start ``strokes`` until the program is stroking, 0.3 s past the first contact
+        (on a loaded machine a run may end at once for want of CPU: then again, up to 4 times)."""
+        for attempt in range(4):
             program = self.cmd("plan", {"strokes": strokes})["program"]
             self.cmd("start", {"program": program["id"]})
-            if self.wait_state("STROKING", "FAULT") == "STROKING" or not self.retry_if_too_busy(attempt):
+            if self.wait_state("STROKING", "FAULT") == "STROKING":
+                time.sleep(0.3)
+                if self.state() == "STROKING":
+                    break
+            if not self.retry_if_too_busy(attempt):
                 break
         assert self.state() == "STROKING", self.log_summary()
         return program
