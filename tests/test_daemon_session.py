@@ -79,8 +79,13 @@ class DaemonProcess:
             self.proc = subprocess.Popen([sys.executable, "-m", "app", "daemon", "--config", str(path)],
                                          stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
         self.t = Telemetry()
+        self.client = None
         gone = lambda: f"daemon exited: {self.log.read_text()[-3000:]}" if self.proc.poll() is not None else None  # noqa: E731
-        self.client = connect_when_ready(cfg, 60.0, gone=gone)
+        try:  # a daemon that does not come up is not left running (its bridge and recorder go with it)
+            self.client = connect_when_ready(cfg, 120.0, gone=gone)  # a loaded machine starts it in over a minute
+        except BaseException:
+            self.close()
+            raise
         self.client.subscribe([K.state, K.joints, K.faults, K.force, K.plan], self.t.on)
 
     def cmd(self, name: str, args: dict | None = None) -> dict:
