@@ -70,8 +70,10 @@ class DaemonProcess:
         cfg["motion"].update(stroke_speed_mm_s=100.0, descend_speed_mm_s=80.0, air_speed_mm_s=300.0, air_acc_mm_s2=1200.0,
                              air_jerk_mm_s3=12000.0, p2p_velocity_fraction=0.9, acceleration_fraction=0.9, jerk_fraction=0.9)  # fmt: skip
         cfg["safety"].update(camera_timeout_ms=1500.0)  # the default 2500 ms, shortened
-        # the simulated force sensors sample in the daemon's own process: on a loaded machine they stall with it
-        cfg["force_control"].update(sensor_timeout_ms=150.0)
+        # the simulated force sensors sample in threads of the daemon's own process, below the force
+        # loop's SCHED_FIFO priority: a loaded machine starves them first (the full suite, with the
+        # other worker busy, left one silent for 153 ms right after contact on three runs of three)
+        cfg["force_control"].update(sensor_timeout_ms=400.0)
         self.cfg = cfg
         self.log = tmp / f"{name}.log"
         path = write_config(cfg, tmp / f"{name}.toml")
@@ -120,10 +122,11 @@ class DaemonProcess:
 
     def too_busy(self) -> bool:
         """The last run ended because this machine did not give the daemon's process the CPU: the
-        bridge's buffer ran dry, or a simulated force sensor (a thread of this same process) fell
-        silent for the 150 ms the tests allow. The daemon then stopped and retreated, as it should."""
+        bridge's buffer ran dry, or a simulated force sensor or the synthetic camera (threads of this
+        same process) fell silent for longer than the tests allow. The daemon then stopped and
+        retreated, as it should (tests that inject those faults do not plan through this)."""
         last = self.cmd("status").get("last_run") or {}
-        return (last.get("ended_by") == "bridge" and last.get("underruns", 0) > 0) or last.get("ended_by") == "force_sensor"
+        return (last.get("ended_by") == "bridge" and last.get("underruns", 0) > 0) or last.get("ended_by") in ("force_sensor", "camera")
 
     def retry_if_too_busy(self, attempt: int) -> bool:
         if self.state() in ("RETREAT", "APPROACH", "STROKING"):  # a fault just after contact: its retreat first
