@@ -73,7 +73,7 @@ class DaemonProcess:
         # the simulated force sensors sample in threads of the daemon's own process, below the force
         # loop's SCHED_FIFO priority: a loaded machine starves them first (the full suite, with the
         # other worker busy, left one silent for 153 ms right after contact on three runs of three)
-        cfg["force_control"].update(sensor_timeout_ms=400.0)
+        cfg["force_control"].update(sensor_timeout_ms=200.0)  # the hard bound: a lost sensor lifts off within 200 ms
         self.cfg = cfg
         self.log = tmp / f"{name}.log"
         path = write_config(cfg, tmp / f"{name}.toml")
