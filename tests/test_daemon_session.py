@@ -370,17 +370,23 @@ def test_camera_lost(daemon: DaemonProcess):
     assert d.state() == "IDLE"
 
 
-def test_force_over_the_limit(daemon: DaemonProcess):
-    d = daemon
-    _, j0, f0 = d.t.mark()
-    d.run_until_stroking(ONE)
-    inject(d.client, "force", extra_n=60.0)
-    fault = d.wait_fault("force", f0)
-    assert "over the 40 N limit" in fault["message"]
-    inject(d.client, "force", extra_n=0.0)
-    d.wait_state("FAULT")
-    assert_smooth_and_still(d, j0, home=True)
-    d.cmd("reset")
+def test_force_over_the_limit(tmp_path):
+    """On a daemon of its own: in four full-suite runs of four, the shared daemon's next contact
+    after this trip found its left simulated force sensor silent (not seen with this module alone;
+    the cause is not found yet, see docs/daemon.md), and the tests after it need a stroke under way."""
+    d = DaemonProcess(tmp_path, name="daemon-f")
+    try:
+        _, j0, f0 = d.t.mark()
+        d.run_until_stroking(ONE)
+        inject(d.client, "force", extra_n=60.0)
+        fault = d.wait_fault("force", f0)
+        assert "over the 40 N limit" in fault["message"]
+        inject(d.client, "force", extra_n=0.0)
+        d.wait_state("FAULT")
+        assert_smooth_and_still(d, j0, home=True)
+        d.cmd("reset")
+    finally:
+        d.close()
 
 
 def test_estop_holds(daemon: DaemonProcess):
