@@ -69,7 +69,8 @@ class DaemonProcess:
         # keep the sessions short (the limit on the skin is 120 mm/s; in the air 0.75 m/s)
         cfg["motion"].update(stroke_speed_mm_s=100.0, descend_speed_mm_s=80.0, air_speed_mm_s=300.0, air_acc_mm_s2=1200.0,
                              air_jerk_mm_s3=12000.0, p2p_velocity_fraction=0.9, acceleration_fraction=0.9, jerk_fraction=0.9)  # fmt: skip
-        cfg["safety"].update(camera_timeout_ms=1500.0)  # the default 2500 ms, shortened
+        # the default camera timeout (2500 ms): the synthetic camera renders in a thread of the daemon,
+        # and a full suite starved it for over 1.5 s during a way home
         # the simulated force sensors sample in threads of the daemon's own process, below the force
         # loop's SCHED_FIFO priority: a loaded machine starves them first (the full suite, with the
         # other worker busy, left one silent for 153 ms right after contact on three runs of three)
