@@ -143,7 +143,13 @@ class DaemonProcess:
         (on a loaded machine a run may end at once for want of CPU: then again, up to 4 times)."""
         for attempt in range(4):
             program = self.cmd("plan", {"strokes": strokes})["program"]
-            self.cmd("start", {"program": program["id"]})
+            try:
+                self.cmd("start", {"program": program["id"]})
+            except CommandRefused as e:  # a new daemon's camera not rendering yet on a loaded machine
+                if attempt == 3 or "camera" not in str(e):
+                    raise
+                time.sleep(2.0)
+                continue
             if self.wait_state("STROKING", "FAULT") == "STROKING":
                 time.sleep(0.3)
                 if self.state() == "STROKING":
